@@ -144,6 +144,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.loss.patch_weight = 0.5  # beta
     config.loss.pixel_weight = 0.5  # gamma
     config.loss.kl_weight = 1.0  # L_KL has weight 1 (paper eq. 6)
+    # L_KL divided by a bias-corrected moving average of its ground-truth cost (losses.kl_normaliser;
+    # ours, after EPro-PnP's normalised Monte-Carlo loss); 0 = the raw KL.
+    config.loss.kl_norm_momentum = 0.01
     config.loss.margin = 0.4  # triplet margin m (paper section 3.5)
     config.loss.pixel_points = 128  # points per image in the pixel triplet (budget; ours)
     config.loss.kl_points = 128  # correspondences per image in the KL term (budget; ours)
@@ -157,6 +160,7 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.train.num_devices = 0  # 0 = all visible devices
     config.train.learning_rate = 1e-4  # Adam (paper section 4.3)
     config.train.lr_decay_steps = ()  # lr / 10 at each of these steps (paper: LR scheduler steps)
+    config.train.warmup_steps = 0  # linear lr warm-up (ours; the paper gives none)
     # Global gradient-norm clip (0 = off). Ours: the Monte-Carlo KL gradient is heavy-tailed
     # while the correspondences are still random (a single step measured a norm of 1e19 at init).
     config.train.grad_clip_norm = 10.0

@@ -119,6 +119,7 @@ def soft_correspondences(point_desc, patch_desc, patch_class, *, model, params, 
 
 class KLOutput(NamedTuple):
     loss: jax.Array
+    cost_gt: jax.Array  # C(pose_gt) of the problem (0 where not used)
     ess: jax.Array
     used: jax.Array  # bool: enough correspondences for the term
     position_err: jax.Array  # of the detached PnP solution (metres)
@@ -186,7 +187,8 @@ def kl_loss(rng, point_desc, points, patch_desc, patch_class, pose_gt, K, valid,
     terms = pnp.monte_carlo_kl(x2d, points, w2d, K, pose_gt, pose_star, sample_rng, num_samples,
                                valid=valid, huber_delta=huber_delta)
     position_err, _ = pose_errors(pose_star, pose_gt)
-    return KLOutput(jnp.where(used, terms.loss, 0.0), terms.ess, used, position_err)
+    return KLOutput(jnp.where(used, terms.loss, 0.0), jnp.where(used, terms.cost_gt, 0.0), terms.ess, used,
+                    position_err)
 
 
 def item_losses(rng, params, model, image_enc, point_enc, positive, K, config):
@@ -216,18 +218,36 @@ def item_losses(rng, params, model, image_enc, point_enc, positive, K, config):
                  huber_delta=loss_cfg.huber_delta if loss_cfg.huber_delta > 0 else None,
                  max_steps=config.train.pnp_max_steps)
     return {"patch": ce, "patch_accuracy": accuracy, "patch_accuracy_baseline": always_out,
-            "pixel": pixel, "kl": kl.loss, "kl_ess": kl.ess, "kl_used": kl.used.astype(jnp.float32),
+            "pixel": pixel, "kl": kl.loss, "kl_cost_gt": kl.cost_gt, "kl_ess": kl.ess, "kl_used": kl.used.astype(jnp.float32),
             "pnp_position_err": kl.position_err, "points_in_image": jnp.sum(in_image).astype(jnp.float32),
             "points_kept": positive.num_kept.astype(jnp.float32),
             "dropped_voxels": jnp.sum(point_enc.num_dropped_voxels).astype(jnp.float32)}
 
 
-def total_loss(params, model, images, K, area, positives, item_rngs, config, axis_name=None):
+def kl_normaliser(ema: jax.Array, step: jax.Array, batch_cost: jax.Array, momentum: float):
+    """Dynamic weight of the KL term: (new ema, divisor) from the batch's mean C(pose_gt).
+
+    ema' = (1 - m) ema + m batch_cost, divisor = ema' / (1 - (1 - m)^(step + 1)) (bias-corrected
+    like Adam's moments, so the first step already divides by its own cost), floored at 1.
+    EPro-PnP divides its Monte-Carlo pose loss by a moving average in the same way (of its
+    weights' global scale); ours tracks the ground-truth cost, which grows with the number of
+    correspondences and the weights' scale alike, so the KL gradient stays O(1) next to the
+    other terms instead of ~1e3 at initialisation.
+    """
+    new = (1.0 - momentum) * ema + momentum * batch_cost
+    divisor = new / (1.0 - (1.0 - momentum) ** (step.astype(jnp.float32) + 1.0))
+    return new, jnp.maximum(divisor, 1.0)
+
+
+def total_loss(params, model, images, K, area, positives, item_rngs, config, axis_name=None, kl_state=None):
     """L over a (per-device) batch: (loss f[], metrics dict of f[]).
 
     images: f[B, H, W, 3]; K: f[B, 3, 3]; area: i32[B]; positives: `batching.Positives` batched;
     item_rngs: keys[B], one per item.
     With `axis_name`, negatives are gathered from every device along that axis.
+    kl_state: (ema f[], step i32[]) of `kl_normaliser` when `config.loss.kl_norm_momentum` > 0
+    (the trainer's state); the KL term is then divided by its divisor (metrics "kl" stays raw;
+    metrics "kl_norm_ema" is the updated ema to carry).
     """
     # Items go through lax.map, not vmap: the per-item program is then the same whatever the
     # local batch size, so N devices reproduce the 1-device numbers bit for bit instead of
@@ -251,7 +271,17 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     metrics = {name: jnp.mean(value) for name, value in per_item.items()}
     metrics["global"] = global_term
     weights = config.loss
+    kl_term = metrics["kl"]
+    if weights.kl_norm_momentum > 0:
+        if kl_state is None:
+            raise ValueError("config.loss.kl_norm_momentum > 0 needs kl_state=(ema, step)")
+        used = jnp.maximum(jnp.sum(per_item["kl_used"]), 1.0)
+        batch_cost = jax.lax.stop_gradient(jnp.sum(per_item["kl_cost_gt"])) / used
+        if axis_name is not None:  # every device divides by the same global-batch value
+            batch_cost = jax.lax.pmean(batch_cost, axis_name)
+        metrics["kl_norm_ema"], metrics["kl_norm"] = kl_normaliser(*kl_state, batch_cost, weights.kl_norm_momentum)
+        kl_term = kl_term / metrics["kl_norm"]
     loss = (weights.global_weight * global_term + weights.patch_weight * metrics["patch"]
-            + weights.pixel_weight * metrics["pixel"] + weights.kl_weight * metrics["kl"])
+            + weights.pixel_weight * metrics["pixel"] + weights.kl_weight * kl_term)
     metrics["loss"] = loss
     return loss, metrics

@@ -95,9 +95,14 @@ def ensure_benchmark(config: ml_collections.ConfigDict) -> None:
 
 
 def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-    """Adam lr 1e-4 divided by 10 at each of train.lr_decay_steps (paper section 4.3)."""
-    return optax.piecewise_constant_schedule(
+    """Adam lr 1e-4 divided by 10 at each of train.lr_decay_steps (paper section 4.3), after a
+    linear warm-up over the first train.warmup_steps (ours; 0 = none)."""
+    decayed = optax.piecewise_constant_schedule(
         config.train.learning_rate, {int(step): 0.1 for step in config.train.lr_decay_steps})
+    warmup = int(config.train.warmup_steps)
+    if warmup <= 0:
+        return decayed
+    return lambda step: decayed(step) * jnp.minimum(1.0, (step + 1.0) / warmup)
 
 
 def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
@@ -136,12 +141,14 @@ def create_state(config: ml_collections.ConfigDict, rng: jax.Array) -> tuple[EP2
     model = EP2PLoc(config.model)
     optimizer = make_optimizer(config)
     key = ("init", config_lib.to_json(config.model), config.train.learning_rate, tuple(config.train.lr_decay_steps),
+           config.train.warmup_steps,
            config.train.grad_clip_norm)
     if key not in _COMPILED:
         def init(rng):
             params = model.init_params(rng)
             return {"step": jnp.zeros((), jnp.int32), "params": params,
-                    "opt_state": optimizer.init(ravel_pytree(params)[0])}
+                    "opt_state": optimizer.init(ravel_pytree(params)[0]),
+                    "kl_norm_ema": jnp.zeros((), jnp.float32)}  # losses.kl_normaliser
         _COMPILED[key] = jax.jit(init)
     return model, optimizer, _COMPILED[key](rng)
 
@@ -170,7 +177,8 @@ def make_train_step(model: EP2PLoc, optimizer: optax.GradientTransformation, con
 
         def loss_fn(params):
             loss, metrics = losses.total_loss(params, model, batch.image, batch.K, batch.area, positives,
-                                              item_rngs, config, axis_name=AXIS)
+                                              item_rngs, config, axis_name=AXIS,
+                                              kl_state=(state["kl_norm_ema"], state["step"]))
             return loss, metrics
 
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
@@ -198,7 +206,9 @@ def make_train_step(model: EP2PLoc, optimizer: optax.GradientTransformation, con
         metrics["param_norm"] = safe_global_norm(new_params)
         params = unravel(new_params)
         metrics["learning_rate"] = schedule(state["step"])
-        return {"step": state["step"] + 1, "params": params, "opt_state": opt_state}, metrics
+        # the KL normaliser's average advances only with an applied update, like the parameters
+        kl_norm_ema = jnp.where(finite, metrics.get("kl_norm_ema", state["kl_norm_ema"]), state["kl_norm_ema"])
+        return {"step": state["step"] + 1, "params": params, "opt_state": opt_state, "kl_norm_ema": kl_norm_ema}, metrics
 
     return train_step
 
@@ -218,7 +228,7 @@ def step_cache_key(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -
     """What a compiled train step depends on: model, loss, optimizer settings and devices."""
     train = config.train
     return ("step", config_lib.to_json(config.model), config_lib.to_json(config.loss), train.batch_size,
-            train.learning_rate, tuple(train.lr_decay_steps), train.pnp_max_steps, train.grad_clip_norm,
+            train.learning_rate, tuple(train.lr_decay_steps), train.warmup_steps, train.pnp_max_steps, train.grad_clip_norm,
             tuple(d.id for d in mesh.devices.flat))
 
 

@@ -35,6 +35,19 @@ def test_global_triplet_uses_only_other_areas_as_negatives():
     np.testing.assert_allclose(same, 0.0)
 
 
+def test_kl_normaliser_bias_corrected_average():
+    m = 0.01
+    # step 0: the divisor is the batch's own cost, whatever the (zero) starting average
+    ema, divisor = losses.kl_normaliser(jnp.float32(0.0), jnp.int32(0), jnp.float32(500.0), m)
+    np.testing.assert_allclose([ema, divisor], [5.0, 500.0], rtol=1e-5)
+    # step 1: bias-corrected mean of 500 and 300 weighted (1 - m) : 1
+    ema, divisor = losses.kl_normaliser(ema, jnp.int32(1), jnp.float32(300.0), m)
+    np.testing.assert_allclose(ema, 0.99 * 5.0 + 3.0, rtol=1e-5)
+    np.testing.assert_allclose(divisor, (0.99 * 500 * m + 300 * m) / (1 - 0.99 ** 2), rtol=1e-5)
+    # a cost below 1 never divides the KL by less than 1 (no amplification)
+    assert float(losses.kl_normaliser(jnp.float32(0.0), jnp.int32(0), jnp.float32(0.01), m)[1]) == 1.0
+
+
 def test_patch_loss_cross_entropy_and_accuracy():
     logits = jnp.array([[0.0, 0.0, 0.0, 0.0], [10.0, 0.0, 0.0, 0.0], [0.0, 0.0, 5.0, 0.0]])
     labels = jnp.array([1, 0, 3])

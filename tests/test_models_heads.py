@@ -28,6 +28,26 @@ def test_factorised_classifier_equals_naive(hidden):
         np.testing.assert_allclose(np.asarray(fast), ref, rtol=1e-4, atol=1e-4)
 
 
+def test_classifier_cosine_term_adds_scaled_dot_products():
+    """cosine_scale > 0: logits = the MLP's + exp(log scale) * point . patch (null patch included)."""
+    rng = np.random.default_rng(4)
+    points = rng.normal(size=(9, 6)).astype(np.float32)
+    patches = rng.normal(size=(5, 6)).astype(np.float32)
+    with_cosine = heads.PatchClassifier((8,), cosine_scale=10.0)
+    params = testing.random_params(with_cosine, points, patches, seed=2)
+    p = jax.tree.map(np.asarray, params["params"])
+    mlp_only = heads.PatchClassifier((8,))
+    mlp_params = {"params": {k: v for k, v in params["params"].items() if k != "cosine_log_scale"}}
+    all_patches = np.concatenate([p["not_in_image"], patches])
+    expected = np.asarray(mlp_only.apply(mlp_params, points, patches)) + np.exp(p["cosine_log_scale"]) * points @ all_patches.T
+    for naive in (False, True):
+        np.testing.assert_allclose(np.asarray(with_cosine.apply(params, points, patches, naive=naive)), expected,
+                                   rtol=1e-4, atol=1e-4)
+    # the scale starts at cosine_scale
+    fresh = with_cosine.init(jax.random.PRNGKey(0), points, patches)
+    np.testing.assert_allclose(np.exp(float(fresh["params"]["cosine_log_scale"])), 10.0, rtol=1e-6)
+
+
 def test_positional_encoding_formula():
     r = np.random.default_rng(2).uniform(-1, 1, (5, 2)).astype(np.float32)
     pe = np.asarray(heads.positional_encoding(jnp.asarray(r), 6))

@@ -82,7 +82,8 @@ def compact_points(points: jax.Array, keep: jax.Array, budget: int) -> tuple[jax
 def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
     """The Swin image encoder of a model config."""
     return swin.SwinEncoder(embed_dim=c.image.embed_dim, depths=tuple(c.image.depths),
-                            num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=c.descriptor_dim)
+                            num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=c.descriptor_dim,
+                            layer_scale=c.image.layer_scale)
 
 
 def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastPointTransformer:
@@ -112,9 +113,10 @@ class EP2PLoc(nn.Module):
         c = self.config
         self.image_encoder = build_image_encoder(c)
         self.point_encoder = build_point_encoder(c)
-        self.image_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim)
-        self.point_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim)
-        self.classifier = heads.PatchClassifier(tuple(c.heads.classifier_hidden))
+        vlad_init = dict(assign_scale=c.vlad.assign_scale, centre_scale=c.vlad.centre_scale)
+        self.image_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
+        self.point_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
+        self.classifier = heads.PatchClassifier(tuple(c.heads.classifier_hidden), c.heads.classifier_cosine_scale)
         self.pixel_mlp = heads.PixelMLP(c.heads.pixel_hidden, c.descriptor_dim, c.heads.num_freqs)
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
 

@@ -54,7 +54,14 @@ def positional_encoding(r: jax.Array, num_freqs: int = 6) -> jax.Array:
 # ---------------------------------------------------------------- modules
 
 class PatchClassifier(nn.Module):
-    """logits[m, c] = MLP(concat(point_m, patch_c)), c = 0 uses a learned "not in image" patch.
+    """logits[m, c] = MLP(concat(point_m, patch_c)) + s * point_m . patch_c, c = 0 a learned
+    "not in image" patch, s = exp(learned log scale) (`cosine_scale` at init; 0 = MLP only).
+
+    The similarity term is ours (the paper gives only the MLP): the split first layer makes the
+    MLP add a point part and a patch part before one ReLU, which compares a point with a patch
+    only coarsely, and in the synthetic runs it stayed at the class prior ("always not in
+    image") for hundreds of steps. The scaled dot product of the unit descriptors gives the
+    cross-entropy a direct, contrastive gradient on both encoders (M x (P+1) x D extra work).
 
     points: f[M, D], patches: f[P, D] -> logits f[M, P + 1]. The first layer is linear, so it is
     split into W_point x_m + W_patch y_c + b and broadcast-added: M*h + (P+1)*h multiply-adds
@@ -63,12 +70,21 @@ class PatchClassifier(nn.Module):
     """
 
     hidden: Sequence[int] = (64,)
+    cosine_scale: float = 0.0
 
     @nn.compact
     def __call__(self, points: jax.Array, patches: jax.Array, naive: bool = False) -> jax.Array:
         dim = patches.shape[-1]
         null_patch = self.param("not_in_image", nn.initializers.normal(1.0 / jnp.sqrt(dim)), (1, dim))
         patches = jnp.concatenate([null_patch, patches], axis=0)
+        mlp = self._mlp(points, patches, naive)
+        if self.cosine_scale <= 0:
+            return mlp
+        log_scale = self.param("cosine_log_scale", nn.initializers.constant(jnp.log(self.cosine_scale)), ())
+        return mlp + jnp.exp(log_scale) * (points @ patches.T)
+
+    def _mlp(self, points: jax.Array, patches: jax.Array, naive: bool) -> jax.Array:
+        dim = patches.shape[-1]
         kernel = self.param("first_kernel", nn.initializers.lecun_normal(), (2 * dim, self.hidden[0]))
         bias = self.param("first_bias", nn.initializers.zeros, (self.hidden[0],))
         out_kernel = self.param("out_kernel", nn.initializers.lecun_normal(), (self.hidden[-1], 1))

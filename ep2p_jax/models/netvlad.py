@@ -23,6 +23,8 @@ class NetVLAD(nn.Module):
 
     num_clusters: int = 64
     out_dim: int = 256
+    assign_scale: float = 1.0  # init std of the assignment logits for unit inputs
+    centre_scale: float = 1.0  # init norm of the centres
 
     @nn.compact
     def __call__(self, descriptors: jax.Array, valid: jax.Array) -> jax.Array:
@@ -30,9 +32,10 @@ class NetVLAD(nn.Module):
             raise ValueError(f"descriptors must be [N, D] with valid [N], got {descriptors.shape}, {valid.shape}")
         dim = descriptors.shape[-1]
         x = l2_normalize(jnp.where(valid[:, None], descriptors, 0.0))  # NetVLAD normalises inputs
-        assign = jax.nn.softmax(nn.Dense(self.num_clusters, name="assign")(x), axis=-1)
+        assign_init = nn.initializers.normal(self.assign_scale / jnp.sqrt(dim))
+        assign = jax.nn.softmax(nn.Dense(self.num_clusters, kernel_init=assign_init, name="assign")(x), axis=-1)
         assign = assign * valid[:, None]
-        centres = self.param("centres", nn.initializers.normal(1.0 / jnp.sqrt(dim)), (self.num_clusters, dim))
+        centres = self.param("centres", nn.initializers.normal(self.centre_scale / jnp.sqrt(dim)), (self.num_clusters, dim))
         vlad = jnp.einsum("nk,nd->kd", assign, x) - jnp.sum(assign, axis=0)[:, None] * centres
         vlad = l2_normalize(l2_normalize(vlad, axis=-1).reshape(-1))
         return l2_normalize(nn.Dense(self.out_dim, name="fc")(vlad))

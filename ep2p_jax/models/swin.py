@@ -139,14 +139,21 @@ class SwinBlock(nn.Module):
     shifted: bool
     mlp_ratio: float = 4.0
     balanced_windows: bool = True
+    layer_scale: float = 0.0  # > 0: residual branches times a learned per-channel scale starting here
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         attention = WindowAttention(self.num_heads, self.max_window)
         y = nn.LayerNorm(epsilon=1e-5)(x)
-        x = x + shifted_window_attention(y, attention, self.max_window, self.shifted, self.balanced_windows)
+        y = shifted_window_attention(y, attention, self.max_window, self.shifted, self.balanced_windows)
+        x = x + self._layer_scale("attn_scale", y)
         y = nn.Dense(int(x.shape[-1] * self.mlp_ratio))(nn.LayerNorm(epsilon=1e-5)(x))
-        return x + nn.Dense(x.shape[-1])(nn.gelu(y, approximate=False))
+        return x + self._layer_scale("mlp_scale", nn.Dense(x.shape[-1])(nn.gelu(y, approximate=False)))
+
+    def _layer_scale(self, name: str, y: jax.Array) -> jax.Array:
+        if self.layer_scale <= 0:
+            return y
+        return y * self.param(name, nn.initializers.constant(self.layer_scale), (y.shape[-1],))
 
 
 class PatchMerging(nn.Module):
@@ -175,6 +182,7 @@ class SwinEncoder(nn.Module):
     window: int = 32
     out_dim: int = 128
     balanced_windows: bool = True  # see the module docstring; False = plain Swin padding
+    layer_scale: float = 0.0  # LayerScale (Touvron et al. 2021) init of every block; 0 = plain Swin
 
     @property
     def stride(self) -> int:
@@ -192,7 +200,8 @@ class SwinEncoder(nn.Module):
             if stage > 0:
                 x = PatchMerging()(x)
             for block in range(depth):
-                x = SwinBlock(heads, self.window, shifted=block % 2 == 1, balanced_windows=self.balanced_windows)(x)
+                x = SwinBlock(heads, self.window, shifted=block % 2 == 1, balanced_windows=self.balanced_windows,
+                              layer_scale=self.layer_scale)(x)
         x = nn.LayerNorm(epsilon=1e-5)(x)
         assert x.shape[:2] == patch_grid((h, w), self.stride), (x.shape, (h, w))
         return l2_normalize(nn.Dense(self.out_dim, name="head")(x).reshape(-1, self.out_dim))
