@@ -27,9 +27,10 @@ def get_config():
     config.loss.kl_points = 96  # correspondences per image in the KL term
     config.loss.kl_samples = 128  # Monte-Carlo samples (EPro-PnP's lower setting)
     config.train.num_steps = 600  # measured to fit the 20-minute CPU budget (README)
-    # 10x the paper's 1e-4: with 600 steps instead of the paper's tens of epochs, 1e-4 barely
-    # moved the patch loss in 150 steps (3.4 vs 2.4 at 1e-3, same batches).
-    config.train.learning_rate = 1e-3
+    # 3x the paper's 1e-4 after a 50-step warm-up: 600 steps instead of the paper's tens of
+    # epochs (1e-4 barely moved the patch loss in 150 steps; 1e-3 collapsed the descriptors).
+    config.train.learning_rate = 3e-4
+    config.train.warmup_steps = 50
     config.train.batch_size = 4  # one item from each of the 4 training areas
     config.train.lr_decay_steps = (450,)  # lr / 10 for the last quarter, as the paper's schedule
     config.train.checkpoint_every = 100

@@ -23,7 +23,8 @@ def full() -> ml_collections.ConfigDict:
     c.image.depths = (2, 2, 18, 2)  # Swin-S
     c.image.num_heads = (3, 6, 12, 24)  # Swin-S
     c.image.window = 32  # paper section 3.1 (Swin-S default is 7); 4 stages -> g = 32
-    c.image.layer_scale = 0.0  # 0 = plain Swin blocks; > 0: LayerScale init (ours, see swin.SwinBlock)
+    c.image.patch_norm = True  # ours: per-image normalisation over patches before the head (swin.SwinEncoder); False = plain
+    c.image.layer_scale = 0.1  # ours: LayerScale init of every block (swin.SwinBlock); 0 = plain Swin blocks
 
     c.point = ml_collections.ConfigDict()
     c.point.voxel_size = 0.05  # metres; our choice: ~1.5x the ~3 cm spacing of 65,536 pts on a room view
@@ -41,12 +42,12 @@ def full() -> ml_collections.ConfigDict:
 
     c.vlad = ml_collections.ConfigDict()
     c.vlad.num_clusters = 64  # K (issue 5; NetVLAD's common 64)
-    c.vlad.assign_scale = 1.0  # init std of the soft-assignment logits (netvlad.NetVLAD)
-    c.vlad.centre_scale = 1.0  # init norm of the centres
+    c.vlad.assign_scale = 100.0  # ours: init std of the soft-assignment logits for unit inputs (netvlad.NetVLAD)
+    c.vlad.centre_scale = 0.0  # ours: centres start at 0
 
     c.heads = ml_collections.ConfigDict()
     c.heads.classifier_hidden = (64,)  # not given by the paper; one hidden layer keeps M x (P+1) fused
-    c.heads.classifier_cosine_scale = 10.0  # ours: + s * point . patch in the logits (heads.PatchClassifier)
+    c.heads.classifier_cosine_scale = 1.0  # ours: + s * point . patch in the logits (heads.PatchClassifier)
     c.heads.pixel_hidden = 256  # two-layer pixel-MLP (paper 3.3); width ours
     c.heads.num_freqs = 6  # NeRF PE L = 6 (paper 3.3)
     c.heads.weight_hidden = 64  # ours

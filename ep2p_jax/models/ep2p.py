@@ -83,7 +83,7 @@ def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
     """The Swin image encoder of a model config."""
     return swin.SwinEncoder(embed_dim=c.image.embed_dim, depths=tuple(c.image.depths),
                             num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=c.descriptor_dim,
-                            layer_scale=c.image.layer_scale)
+                            layer_scale=c.image.layer_scale, patch_norm=c.image.patch_norm)
 
 
 def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastPointTransformer:

@@ -183,6 +183,7 @@ class SwinEncoder(nn.Module):
     out_dim: int = 128
     balanced_windows: bool = True  # see the module docstring; False = plain Swin padding
     layer_scale: float = 0.0  # LayerScale (Touvron et al. 2021) init of every block; 0 = plain Swin
+    patch_norm: bool = False  # normalise each channel over the image's patches before the head (ours)
 
     @property
     def stride(self) -> int:
@@ -203,5 +204,13 @@ class SwinEncoder(nn.Module):
                 x = SwinBlock(heads, self.window, shifted=block % 2 == 1, balanced_windows=self.balanced_windows,
                               layer_scale=self.layer_scale)(x)
         x = nn.LayerNorm(epsilon=1e-5)(x)
+        if self.patch_norm:
+            # per-channel statistics over the image's patches, as the point encoder's MaskedNorm
+            # over a submap's points: the patches of one image cannot all collapse onto one
+            # descriptor (which the plain head did within ~50 steps from scratch, measured).
+            mean = jnp.mean(x, axis=(0, 1))
+            var = jnp.mean(jnp.square(x - mean), axis=(0, 1))
+            x = (x - mean) * jax.lax.rsqrt(var + 1e-5)
+            x = x * self.param("patch_norm_scale", nn.initializers.ones, (x.shape[-1],))
         assert x.shape[:2] == patch_grid((h, w), self.stride), (x.shape, (h, w))
         return l2_normalize(nn.Dense(self.out_dim, name="head")(x).reshape(-1, self.out_dim))
