@@ -54,3 +54,12 @@ def test_permutation_and_mask_invariance(vlad):
     np.testing.assert_allclose(np.asarray(apply(params, junk, valid)), base, atol=1e-6)
     # a valid entry does matter
     assert np.abs(np.asarray(apply(params, junk, np.arange(N) < 29)) - base).max() > 1e-4
+
+
+def test_init_scales():
+    """assign_scale: assignment logits of unit inputs with std assign_scale; centre_scale 0: zero centres."""
+    module = netvlad.NetVLAD(num_clusters=64, out_dim=12, assign_scale=100.0, centre_scale=0.0)
+    params = module.init(jax.random.PRNGKey(0), np.zeros((N, 128), np.float32), np.ones(N, bool))["params"]
+    kernel = np.asarray(params["assign"]["kernel"])
+    np.testing.assert_allclose(kernel.std() * np.sqrt(128), 100.0, rtol=0.05)
+    assert not np.any(np.asarray(params["centres"]))

@@ -63,7 +63,7 @@ def _layer_norm(x, p, eps=1e-5):
     return (x - mean) / np.sqrt(var + eps) * p["scale"] + p["bias"]
 
 
-def _brute_force_block(x, p, heads, max_window, shifted):
+def _brute_force_block(x, p, heads, max_window, shifted, layer_scale=False):
     """SwinBlock in NumPy: every real query attends the real keys of its (shifted) window."""
     h, w, c = x.shape
     (wh, hp, sh), (ww, wp, sw) = swin.window_plan(h, max_window), swin.window_plan(w, max_window)
@@ -85,10 +85,11 @@ def _brute_force_block(x, p, heads, max_window, shifted):
             logits = np.einsum("hd,nhd->nh", qkv[i, j, 0] * (c // heads) ** -0.5, k) + bias
             weights = np.exp(logits - logits.max(0))
             out[i, j] = np.einsum("nh,nhd->hd", weights / weights.sum(0), v)
-    x = x + out.reshape(h, w, c) @ a["proj"]["kernel"] + a["proj"]["bias"]
+    attn_scale, mlp_scale = (p["attn_scale"], p["mlp_scale"]) if layer_scale else (1.0, 1.0)
+    x = x + attn_scale * (out.reshape(h, w, c) @ a["proj"]["kernel"] + a["proj"]["bias"])
     y = _layer_norm(x, p["LayerNorm_1"]) @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"]
     y = 0.5 * y * (1 + erf(y / np.sqrt(2)))
-    return x + y @ p["Dense_1"]["kernel"] + p["Dense_1"]["bias"]
+    return x + mlp_scale * (y @ p["Dense_1"]["kernel"] + p["Dense_1"]["bias"])
 
 
 @pytest.mark.parametrize("shifted", [False, True])
@@ -99,6 +100,37 @@ def test_swin_block_matches_brute_force(shifted):
     out = np.asarray(jax.jit(block.apply)(params, x))
     p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
     np.testing.assert_allclose(out, _brute_force_block(x.astype(np.float64), p, 2, 4, shifted), atol=2e-4)
+
+
+def test_layer_scale_block_matches_brute_force_and_starts_at_its_value():
+    x = np.random.default_rng(3).normal(size=(7, 10, 8)).astype(np.float32)
+    block = swin.SwinBlock(num_heads=2, max_window=4, shifted=True, layer_scale=0.1)
+    fresh = block.init(jax.random.PRNGKey(0), x)["params"]
+    np.testing.assert_allclose(np.asarray(fresh["attn_scale"]), 0.1)
+    np.testing.assert_allclose(np.asarray(fresh["mlp_scale"]), 0.1)
+    params = testing.random_params(block, x, seed=4)  # random scales too
+    out = np.asarray(jax.jit(block.apply)(params, x))
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    np.testing.assert_allclose(out, _brute_force_block(x.astype(np.float64), p, 2, 4, True, layer_scale=True), atol=2e-4)
+    # zero scales: the block is the identity
+    zero = jax.tree.map(lambda a: a, params)
+    zero["params"]["attn_scale"] = jnp.zeros(8)
+    zero["params"]["mlp_scale"] = jnp.zeros(8)
+    np.testing.assert_allclose(np.asarray(block.apply(zero, x)), x, atol=1e-6)
+
+
+def test_normalise_over_patches_matches_numpy():
+    x = np.random.default_rng(5).normal(2.0, 3.0, size=(3, 4, 6)).astype(np.float32)
+    got = np.asarray(swin.normalise_over_patches(jnp.asarray(x)))
+    x64 = x.astype(np.float64).reshape(-1, 6)
+    ref = (x64 - x64.mean(0)) / np.sqrt(x64.var(0) + 1e-5)
+    np.testing.assert_allclose(got.reshape(-1, 6), ref, atol=1e-5)
+    # so an encoder with patch_norm cannot give one descriptor to every patch of a varied image
+    encoder = swin.SwinEncoder(embed_dim=8, depths=(1, 1), num_heads=(1, 1), window=4, out_dim=16, patch_norm=True)
+    image = np.random.default_rng(6).uniform(-1, 1, (32, 32, 3)).astype(np.float32)
+    desc = np.asarray(encoder.apply(testing.random_params(encoder, image, seed=7), image))
+    cos = desc @ desc.T
+    assert desc.shape == (16, 16) and cos[~np.eye(16, dtype=bool)].mean() < 0.5  # 4 x 4 patches of g = 8
 
 
 def _narrow_four_stage():

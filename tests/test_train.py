@@ -13,7 +13,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from ep2p_jax import train
+from ep2p_jax import config as config_lib, train
 from conftest import REPO, tiny_config
 
 TERMS = ("loss", "global", "patch", "pixel", "kl")
@@ -124,3 +124,14 @@ def test_non_finite_loss_stops_with_the_term_named(tiny_benchmark, reference_run
     with pytest.raises(train.NonFiniteLossError, match="step 1: term 'pixel'"):
         train.train(tiny_config(tiny_benchmark, 6), str(tmp_path / "nan"), progress=False)
     assert ocp.CheckpointManager(str(tmp_path / "nan" / "checkpoints")).latest_step() is None
+
+
+def test_learning_rate_warmup_then_decay():
+    config = config_lib.base_config("tiny")
+    config.train.learning_rate, config.train.warmup_steps, config.train.lr_decay_steps = 1e-3, 4, (10,)
+    schedule = train.learning_rate_schedule(config)
+    np.testing.assert_allclose([float(schedule(s)) for s in (0, 1, 3, 4, 9, 10, 20)],
+                               [2.5e-4, 5e-4, 1e-3, 1e-3, 1e-3, 1e-4, 1e-4], rtol=1e-6)
+    config.train.warmup_steps = 0  # the paper's schedule: constant, then / 10
+    schedule = train.learning_rate_schedule(config)
+    np.testing.assert_allclose([float(schedule(s)) for s in (0, 9, 10)], [1e-3, 1e-3, 1e-4], rtol=1e-6)

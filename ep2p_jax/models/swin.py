@@ -167,6 +167,13 @@ class PatchMerging(nn.Module):
         return nn.Dense(2 * c, use_bias=False)(nn.LayerNorm(epsilon=1e-5)(x))
 
 
+def normalise_over_patches(x: jax.Array, eps: float = 1e-5) -> jax.Array:
+    """x: f[H, W, C] -> each channel with zero mean and unit variance over the H x W patches."""
+    mean = jnp.mean(x, axis=(0, 1))
+    var = jnp.mean(jnp.square(x - mean), axis=(0, 1))
+    return (x - mean) * jax.lax.rsqrt(var + eps)
+
+
 def patch_grid(image_hw: tuple[int, int], stride: int) -> tuple[int, int]:
     """Number of 2D patches (rows, cols) the encoder returns for an image size: ceil(H/g), ceil(W/g)."""
     return math.ceil(image_hw[0] / stride), math.ceil(image_hw[1] / stride)
@@ -208,9 +215,6 @@ class SwinEncoder(nn.Module):
             # per-channel statistics over the image's patches, as the point encoder's MaskedNorm
             # over a submap's points: the patches of one image cannot all collapse onto one
             # descriptor (which the plain head did within ~50 steps from scratch, measured).
-            mean = jnp.mean(x, axis=(0, 1))
-            var = jnp.mean(jnp.square(x - mean), axis=(0, 1))
-            x = (x - mean) * jax.lax.rsqrt(var + 1e-5)
-            x = x * self.param("patch_norm_scale", nn.initializers.ones, (x.shape[-1],))
+            x = normalise_over_patches(x) * self.param("patch_norm_scale", nn.initializers.ones, (x.shape[-1],))
         assert x.shape[:2] == patch_grid((h, w), self.stride), (x.shape, (h, w))
         return l2_normalize(nn.Dense(self.out_dim, name="head")(x).reshape(-1, self.out_dim))
