@@ -125,12 +125,19 @@ def test_normalise_over_patches_matches_numpy():
     x64 = x.astype(np.float64).reshape(-1, 6)
     ref = (x64 - x64.mean(0)) / np.sqrt(x64.var(0) + 1e-5)
     np.testing.assert_allclose(got.reshape(-1, 6), ref, atol=1e-5)
-    # so an encoder with patch_norm cannot give one descriptor to every patch of a varied image
-    encoder = swin.SwinEncoder(embed_dim=8, depths=(1, 1), num_heads=(1, 1), window=4, out_dim=16, patch_norm=True)
-    image = np.random.default_rng(6).uniform(-1, 1, (32, 32, 3)).astype(np.float32)
-    desc = np.asarray(encoder.apply(testing.random_params(encoder, image, seed=7), image))
-    cos = desc @ desc.T
-    assert desc.shape == (16, 16) and cos[~np.eye(16, dtype=bool)].mean() < 0.5  # 4 x 4 patches of g = 8
+    # In an encoder at init, the image's patches then share far less of one common descriptor:
+    # a two-tone image (measured mean cosine between its 16 patches: 0.41 plain, 0.02 with it).
+    image = np.zeros((32, 32, 3), np.float32)
+    image[:, 16:] = 0.5
+    image += np.random.default_rng(1).normal(0, 0.01, image.shape).astype(np.float32)
+    mean_cos = {}
+    for patch_norm in (False, True):
+        encoder = swin.SwinEncoder(embed_dim=8, depths=(1, 1), num_heads=(1, 1), window=4, out_dim=16,
+                                   patch_norm=patch_norm)
+        desc = np.asarray(encoder.apply(encoder.init(jax.random.PRNGKey(0), image), image))
+        assert desc.shape == (16, 16)  # 4 x 4 patches of g = 8
+        mean_cos[patch_norm] = (desc @ desc.T)[~np.eye(16, dtype=bool)].mean()
+    assert mean_cos[True] < 0.1 < 0.3 < mean_cos[False], mean_cos
 
 
 def _narrow_four_stage():
