@@ -275,10 +275,11 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     if weights.kl_norm_momentum > 0:
         if kl_state is None:
             raise ValueError("config.loss.kl_norm_momentum > 0 needs kl_state=(ema, step)")
-        used = jnp.maximum(jnp.sum(per_item["kl_used"]), 1.0)
-        batch_cost = jax.lax.stop_gradient(jnp.sum(per_item["kl_cost_gt"])) / used
-        if axis_name is not None:  # every device divides by the same global-batch value
-            batch_cost = jax.lax.pmean(batch_cost, axis_name)
+        cost_sum = jax.lax.stop_gradient(jnp.sum(per_item["kl_cost_gt"]))
+        used = jnp.sum(per_item["kl_used"])
+        if axis_name is not None:  # every device divides by the same global-batch mean
+            cost_sum, used = jax.lax.pmean(cost_sum, axis_name), jax.lax.pmean(used, axis_name)
+        batch_cost = cost_sum / jnp.maximum(used, 1e-6)
         metrics["kl_norm_ema"], metrics["kl_norm"] = kl_normaliser(*kl_state, batch_cost, weights.kl_norm_momentum)
         kl_term = kl_term / metrics["kl_norm"]
     loss = (weights.global_weight * global_term + weights.patch_weight * metrics["patch"]

@@ -85,7 +85,7 @@ def test_two_devices_match_one_device(tiny_benchmark, reference_run, tmp_path):
     train.train(config, str(tmp_path / "two"), progress=False)
     one, two = losses_of(workdir), losses_of(tmp_path / "two")
     for step in range(1, 6):
-        np.testing.assert_allclose(two[step], one[step], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(two[step], one[step], rtol=1e-4, atol=1e-5, err_msg=f"step {step}, {TERMS}")
 
 
 def test_sigkill_then_restart_gives_the_same_losses(tiny_benchmark, reference_run, tmp_path):

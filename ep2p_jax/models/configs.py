@@ -42,7 +42,7 @@ def full() -> ml_collections.ConfigDict:
 
     c.vlad = ml_collections.ConfigDict()
     c.vlad.num_clusters = 64  # K (issue 5; NetVLAD's common 64)
-    c.vlad.assign_scale = 100.0  # ours: init std of the soft-assignment logits for unit inputs (netvlad.NetVLAD)
+    c.vlad.assign_scale = 30.0  # ours: init std of the soft-assignment logits for unit inputs (netvlad.NetVLAD; 100 broke the 2-device equality)
     c.vlad.centre_scale = 0.0  # ours: centres start at 0
 
     c.heads = ml_collections.ConfigDict()
