@@ -11,7 +11,8 @@ the data present (600 steps of batch 4 in ~14-16 min, then 70 held-out queries a
 3-6 minutes of generation the first time, ~6 GB of memory. Expected result today: only partly
 trained — the global triplet falls (0.38 -> ~0.22) and held-out global recall@1 / @25 reach
 10 / 83 % (6 / 69 % before the anti-collapse defaults), but the patch classifier stays at
-the always-"not in image" baseline, so recall is 0 (issue #6 is open on this). The paper's ablations on the same run:
+the always-"not in image" baseline, so recall is 0 (issue #6 is open on this).
+The paper's ablations on the same run:
 
     python -m ep2p_jax.evaluate experiments/synthetic.py --workdir runs/synthetic --ablations
 """
