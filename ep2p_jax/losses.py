@@ -218,23 +218,25 @@ def item_losses(rng, params, model, image_enc, point_enc, positive, K, config):
                  huber_delta=loss_cfg.huber_delta if loss_cfg.huber_delta > 0 else None,
                  max_steps=config.train.pnp_max_steps)
     return {"patch": ce, "patch_accuracy": accuracy, "patch_accuracy_baseline": always_out,
-            "pixel": pixel, "kl": kl.loss, "kl_cost_gt": kl.cost_gt, "kl_ess": kl.ess, "kl_used": kl.used.astype(jnp.float32),
+            "pixel": pixel, "kl": kl.loss, "kl_cost_gt": kl.cost_gt, "kl_ess": kl.ess,
+            "kl_used": kl.used.astype(jnp.float32),
             "pnp_position_err": kl.position_err, "points_in_image": jnp.sum(in_image).astype(jnp.float32),
             "points_kept": positive.num_kept.astype(jnp.float32),
             "dropped_voxels": jnp.sum(point_enc.num_dropped_voxels).astype(jnp.float32)}
 
 
-def kl_normaliser(ema: jax.Array, step: jax.Array, batch_cost: jax.Array, momentum: float):
+def kl_normaliser(ema: jax.Array, step: jax.Array, batch_cost: jax.Array, momentum: float, has_cost=True):
     """Dynamic weight of the KL term: (new ema, divisor) from the batch's mean C(pose_gt).
 
     ema' = (1 - m) ema + m batch_cost, divisor = ema' / (1 - (1 - m)^(step + 1)) (bias-corrected
     like Adam's moments, so the first step already divides by its own cost), floored at 1.
+    A batch without a used KL item (`has_cost` False) leaves the average where it was.
     EPro-PnP divides its Monte-Carlo pose loss by a moving average in the same way (of its
     weights' global scale); ours tracks the ground-truth cost, which grows with the number of
     correspondences and the weights' scale alike, so the KL gradient stays O(1) next to the
     other terms instead of ~1e3 at initialisation.
     """
-    new = (1.0 - momentum) * ema + momentum * batch_cost
+    new = jnp.where(has_cost, (1.0 - momentum) * ema + momentum * batch_cost, ema)
     divisor = new / (1.0 - (1.0 - momentum) ** (step.astype(jnp.float32) + 1.0))
     return new, jnp.maximum(divisor, 1.0)
 
@@ -279,8 +281,8 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
         used = jnp.sum(per_item["kl_used"])
         if axis_name is not None:  # every device divides by the same global-batch mean
             cost_sum, used = jax.lax.pmean(cost_sum, axis_name), jax.lax.pmean(used, axis_name)
-        batch_cost = cost_sum / jnp.maximum(used, 1e-6)
-        metrics["kl_norm_ema"], metrics["kl_norm"] = kl_normaliser(*kl_state, batch_cost, weights.kl_norm_momentum)
+        metrics["kl_norm_ema"], metrics["kl_norm"] = kl_normaliser(
+            *kl_state, cost_sum / jnp.maximum(used, 1e-6), weights.kl_norm_momentum, has_cost=used > 0)
         kl_term = kl_term / metrics["kl_norm"]
     loss = (weights.global_weight * global_term + weights.patch_weight * metrics["patch"]
             + weights.pixel_weight * metrics["pixel"] + weights.kl_weight * kl_term)

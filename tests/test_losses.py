@@ -46,6 +46,9 @@ def test_kl_normaliser_bias_corrected_average():
     np.testing.assert_allclose(divisor, (0.99 * 500 * m + 300 * m) / (1 - 0.99 ** 2), rtol=1e-5)
     # a cost below 1 never divides the KL by less than 1 (no amplification)
     assert float(losses.kl_normaliser(jnp.float32(0.0), jnp.int32(0), jnp.float32(0.01), m)[1]) == 1.0
+    # a batch with no used KL item does not move the average
+    kept, _ = losses.kl_normaliser(jnp.float32(7.0), jnp.int32(3), jnp.float32(0.0), m, has_cost=jnp.bool_(False))
+    assert float(kept) == 7.0
 
 
 def test_patch_loss_cross_entropy_and_accuracy():

@@ -214,7 +214,7 @@ class SwinEncoder(nn.Module):
         if self.patch_norm:
             # per-channel statistics over the image's patches, as the point encoder's MaskedNorm
             # over a submap's points: the patches of one image cannot all collapse onto one
-            # descriptor (which the plain head did within ~50 steps from scratch, measured).
+            # descriptor (which the plain head did within 20-40 steps from scratch, measured).
             x = normalise_over_patches(x) * self.param("patch_norm_scale", nn.initializers.ones, (x.shape[-1],))
         assert x.shape[:2] == patch_grid((h, w), self.stride), (x.shape, (h, w))
         return l2_normalize(nn.Dense(self.out_dim, name="head")(x).reshape(-1, self.out_dim))
