@@ -270,8 +270,18 @@ def restore_latest(manager: ocp.CheckpointManager, state: dict) -> tuple[dict, i
     if step is None:
         return state, 0
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
-    restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    try:
+        restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    except ValueError as error:  # orbax's structure/shape mismatch
+        raise CheckpointMismatchError(
+            f"checkpoint {step} in {manager.directory} does not match this config's model and trainer state "
+            f"(written by another model config or an older version of ep2p_jax): use a new --workdir, or the "
+            f"config it was trained with. orbax: {str(error)[:300]}") from None
     return restored, int(step)
+
+
+class CheckpointMismatchError(ValueError):
+    """The workdir's checkpoint has another parameter / state structure than the config's."""
 
 
 class MetricsLog:

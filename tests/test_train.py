@@ -9,6 +9,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
@@ -135,3 +136,17 @@ def test_learning_rate_warmup_then_decay():
     config.train.warmup_steps = 0  # the paper's schedule: constant, then / 10
     schedule = train.learning_rate_schedule(config)
     np.testing.assert_allclose([float(schedule(s)) for s in (0, 9, 10)], [1e-3, 1e-3, 1e-4], rtol=1e-6)
+
+
+def test_restoring_a_checkpoint_of_another_structure_names_the_problem(tmp_path):
+    config = config_lib.base_config("tiny")
+    manager = train.checkpoint_manager(str(tmp_path), config)
+    manager.save(3, args=ocp.args.StandardSave({"step": jnp.int32(3), "params": {"w": jnp.ones(2)}}))
+    manager.wait_until_finished()
+    other = {"step": jnp.int32(0), "params": {"w": jnp.ones(2)}, "kl_norm_ema": jnp.float32(0)}
+    with pytest.raises(train.CheckpointMismatchError, match="does not match this config"):
+        train.restore_latest(train.checkpoint_manager(str(tmp_path), config), other)
+    # the same structure restores
+    state, step = train.restore_latest(train.checkpoint_manager(str(tmp_path), config),
+                                       {"step": jnp.int32(0), "params": {"w": jnp.zeros(2)}})
+    assert step == 3 and np.all(np.asarray(state["params"]["w"]) == 1)
