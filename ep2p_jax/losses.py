@@ -57,6 +57,25 @@ def patch_loss(logits: jax.Array, labels: jax.Array, valid: jax.Array) -> tuple[
     return jnp.sum(jnp.where(valid, nll, 0.0)) / count, jnp.sum(correct) / count
 
 
+def patch_diagnostics(logits: jax.Array, labels: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """What the patch accuracy hides while it sits at the always-"not in image" baseline.
+
+    prior_ce: the cross-entropy of the best predictor that ignores the point (this item's own
+    label frequencies), i.e. the entropy of the valid labels; L_patch below it means the
+    classifier uses the descriptors. in_image_accuracy: among valid points with a label > 0,
+    the fraction whose best patch (class 0 left out) is the right one (chance 1 / P).
+    logits: f[M, P+1], labels: i32[M], valid: bool[M] -> (f[], f[]).
+    """
+    num_classes = logits.shape[-1]
+    counts = jnp.zeros((num_classes,), jnp.float32).at[labels].add(valid.astype(jnp.float32))
+    freq = counts / jnp.maximum(jnp.sum(counts), 1.0)
+    prior_ce = -jnp.sum(jnp.where(freq > 0, freq * jnp.log(jnp.where(freq > 0, freq, 1.0)), 0.0))
+    in_image = valid & (labels > 0)
+    best_patch = jnp.argmax(logits[:, 1:], axis=-1) + 1
+    in_image_accuracy = jnp.sum(in_image & (best_patch == labels)) / jnp.maximum(jnp.sum(in_image), 1)
+    return prior_ce, in_image_accuracy
+
+
 def select_points(rng, candidates: jax.Array, budget: int) -> tuple[jax.Array, jax.Array]:
     """Uniform random subset of the True entries of candidates bool[M]: (index i32[k], valid bool[k])."""
     scores = jnp.where(candidates, jax.random.uniform(rng, candidates.shape), -1.0)
@@ -200,6 +219,7 @@ def item_losses(rng, params, model, image_enc, point_enc, positive, K, config):
     logits = model.apply(params, point_enc.point_desc, image_enc.patch_desc, method=EP2PLoc.classify_patches)
     ce, accuracy = patch_loss(logits, positive.patch_label, point_valid)
     in_image = point_valid & (positive.patch_label > 0)
+    prior_ce, in_image_accuracy = patch_diagnostics(logits, positive.patch_label, point_valid)
     always_out = jnp.sum(point_valid & (positive.patch_label == 0)) / jnp.maximum(jnp.sum(point_valid), 1)
 
     pixel_rng, negative_rng, kl_select_rng, kl_rng = jax.random.split(rng, 4)
@@ -218,6 +238,7 @@ def item_losses(rng, params, model, image_enc, point_enc, positive, K, config):
                  huber_delta=loss_cfg.huber_delta if loss_cfg.huber_delta > 0 else None,
                  max_steps=config.train.pnp_max_steps)
     return {"patch": ce, "patch_accuracy": accuracy, "patch_accuracy_baseline": always_out,
+            "patch_prior_ce": prior_ce, "patch_accuracy_in_image": in_image_accuracy,
             "pixel": pixel, "kl": kl.loss, "kl_cost_gt": kl.cost_gt, "kl_ess": kl.ess,
             "kl_used": kl.used.astype(jnp.float32),
             "pnp_position_err": kl.position_err, "points_in_image": jnp.sum(in_image).astype(jnp.float32),

@@ -62,6 +62,22 @@ def test_patch_loss_cross_entropy_and_accuracy():
     np.testing.assert_allclose(accuracy, 0.5)
 
 
+def test_patch_diagnostics_prior_entropy_and_in_image_accuracy():
+    # valid labels 0, 0, 2, 3 (frequencies 1/2, 1/4, 1/4); the last row is padding.
+    logits = jnp.array([[9.0, 1.0, 0.0, 0.0], [9.0, 0.0, 0.0, 2.0], [9.0, 0.0, 3.0, 1.0],
+                        [9.0, 4.0, 0.0, 2.0], [0.0, 0.0, 0.0, 9.0]])
+    labels = jnp.array([0, 0, 2, 3, 3])
+    valid = jnp.array([True, True, True, True, False])
+    prior_ce, in_image_accuracy = losses.patch_diagnostics(logits, labels, valid)
+    np.testing.assert_allclose(prior_ce, -(0.5 * np.log(0.5) + 2 * 0.25 * np.log(0.25)), rtol=1e-6)
+    # in image: row 2 (best patch 2, right), row 3 (best patch 1, wrong); class 0 is ignored.
+    np.testing.assert_allclose(in_image_accuracy, 0.5)
+    # the prior predictor itself reaches exactly prior_ce as its cross-entropy
+    freq = jnp.log(jnp.array([0.5, 1e-30, 0.25, 0.25]))
+    ce, _ = losses.patch_loss(jnp.broadcast_to(freq, (5, 4)), labels, valid)
+    np.testing.assert_allclose(ce, prior_ce, rtol=1e-5)
+
+
 def test_select_points_only_candidates_and_budget():
     candidates = jnp.zeros(50, bool).at[jnp.array([3, 7, 11, 40])].set(True)
     index, valid = losses.select_points(jax.random.PRNGKey(0), candidates, 6)
