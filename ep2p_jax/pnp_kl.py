@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jax.scipy.special import gammaln, logsumexp
 
 from ep2p_jax import pnp_problem as pp
+from ep2p_jax import small_linalg
 
 # Student-t proposal: heavy tails (EPro-PnP uses nu = 3) keep the importance weights bounded
 # when the Gauss-Newton Hessian underestimates the spread (Huber, few points).
@@ -59,14 +60,16 @@ def sample_proposal(prob: pp.Problem, rot, trans, rng, num_samples: int) -> Samp
     hessian = hessian + jnp.eye(_DIM, dtype=rot.dtype) * (
         1e-6 * jnp.trace(hessian) / _DIM + jnp.finfo(rot.dtype).tiny ** 0.5
     )
-    chol = jnp.linalg.cholesky(hessian)
+    chol = small_linalg.cholesky(hessian)  # no LAPACK call (see small_linalg)
     key_normal, key_chi2 = jax.random.split(rng)
     normal = jax.random.normal(key_normal, (num_samples, _DIM), rot.dtype)
-    chi2 = 2.0 * jax.random.gamma(key_chi2, _DOF / 2.0, (num_samples,), rot.dtype)
+    # chi-square with nu = 3 degrees of freedom, exactly, as a sum of 3 squared normals: no
+    # rejection loop (jax.random.gamma's while loop serialised the whole KL program on CPU).
+    chi2 = jnp.sum(jax.random.normal(key_chi2, (num_samples, int(_DOF)), rot.dtype) ** 2, axis=-1)
     chi2 = jnp.maximum(chi2, jnp.finfo(rot.dtype).tiny)
     # delta = L^-T z / sqrt(chi2 / nu) has covariance scale H^-1, and delta^T H delta = |z|^2 nu/chi2.
     white = normal * jnp.sqrt(_DOF / chi2)[:, None]
-    delta = jax.scipy.linalg.solve_triangular(chol.T, white.T, lower=False).T
+    delta = small_linalg.solve_upper(chol.T, white.T).T
     log_q = (
         gammaln((_DOF + _DIM) / 2.0) - gammaln(_DOF / 2.0) - 0.5 * _DIM * jnp.log(_DOF * jnp.pi)
         + jnp.sum(jnp.log(jnp.diagonal(chol)))

@@ -230,6 +230,40 @@ def sample_costs(prob: Problem, rot, trans) -> jax.Array:
     the per-point sums as row reductions and one GEMM, several times faster than autodiff's on
     CPU. Gradients flow to x2d, x3d and w2d only (the poses are detached draws, K is fixed).
     """
+    chunks = _point_chunks(prob, rot.shape[0])
+    if chunks is None:
+        return _block_costs(prob, rot, trans)
+    return jnp.sum(_map_blocks(lambda block: _block_costs(block, rot, trans), prob, chunks), 0)
+
+
+# Pairs per block of the S x N loops (~0.5 MB per f32 array): the ~10 passes of the backward
+# over [block, S] arrays then hit the cache instead of streaming [N, S] arrays from memory each
+# time (2,730 points x 512 samples: KL + gradient 25 -> 13 ms on 2 cores).
+_BLOCK_PAIRS = 1 << 17
+
+
+def _point_chunks(prob: Problem, num_poses: int) -> Problem | None:
+    """prob's rows in blocks f[C, block, ...] (zero-weight padding), or None when one block will do."""
+    num_points = prob.x2d.shape[0]
+    block = max(64, _BLOCK_PAIRS // max(num_poses, 1))
+    if num_points <= 2 * block:
+        return None
+    padded = -(-num_points // block) * block
+
+    def blocks(a):
+        a = jnp.pad(a, ((0, padded - num_points), (0, 0)))
+        return a.reshape(-1, block, a.shape[-1])
+
+    return prob._replace(x2d=blocks(prob.x2d), x3d=blocks(prob.x3d), w2d=blocks(prob.w2d))
+
+
+def _map_blocks(fn, prob: Problem, chunks: Problem):
+    """lax.map of fn(block Problem) over the row blocks of `chunks` (K, z_min, Huber shared)."""
+    return jax.lax.map(lambda rows: fn(prob._replace(x2d=rows[0], x3d=rows[1], w2d=rows[2])),
+                       (chunks.x2d, chunks.x3d, chunks.w2d))
+
+
+def _block_costs(prob: Problem, rot, trans) -> jax.Array:
     errors = _errors_batch(prob, _project_batch(prob, rot, trans)[0])
     return jnp.sum(robust(errors[0] ** 2 + errors[1] ** 2, prob.huber_delta), 0)
 
@@ -240,6 +274,24 @@ def _sample_costs_fwd(prob, rot, trans):
 
 def _sample_costs_bwd(saved, cotangent):
     prob, rot, trans = saved
+    chunks = _point_chunks(prob, rot.shape[0])
+    if chunks is None:
+        grads = _block_grads(prob, rot, trans, cotangent)
+    else:
+        num_points = prob.x2d.shape[0]
+        grads = _map_blocks(lambda block: _block_grads(block, rot, trans, cotangent), prob, chunks)
+        grads = [g.reshape(-1, g.shape[-1])[:num_points] for g in grads]
+    grad_x2d, grad_x3d, grad_w2d = grads
+    zeros = lambda a: None if a is None else jnp.zeros_like(a)  # noqa: E731
+    grad_prob = Problem(
+        x2d=grad_x2d, x3d=grad_x3d, w2d=grad_w2d, K=zeros(prob.K), z_min=zeros(prob.z_min),
+        huber_delta=zeros(prob.huber_delta),
+    )
+    return grad_prob, jnp.zeros_like(rot), jnp.zeros_like(trans)
+
+
+def _block_grads(prob: Problem, rot, trans, cotangent):
+    """(d/dx2d, d/dx3d, d/dw2d) of cotangent . C(poses) for the rows of prob."""
     pixels, inv_depth, depth_sign = _project_batch(prob, rot, trans)
     # Draws with zero importance weight (cotangent 0) often sit where the projection blows up
     # (points near the image plane): their products would overflow to inf, and inf * 0 is NaN
@@ -269,12 +321,7 @@ def _sample_costs_bwd(saved, cotangent):
     # d cam / d X = R: grad X_j = sum over poses of sum_i d_cam_i R[s, i, j].
     grad_x3d = jnp.stack([over_poses(d_cam_x * rot[None, :, 0, j] + d_cam_y * rot[None, :, 1, j]
                                      + d_cam_z * rot[None, :, 2, j]) for j in range(3)], -1)
-    zeros = lambda a: None if a is None else jnp.zeros_like(a)  # noqa: E731
-    grad_prob = Problem(
-        x2d=grad_x2d, x3d=grad_x3d, w2d=grad_w2d, K=zeros(prob.K), z_min=zeros(prob.z_min),
-        huber_delta=zeros(prob.huber_delta),
-    )
-    return grad_prob, jnp.zeros_like(rot), jnp.zeros_like(trans)
+    return grad_x2d, grad_x3d, grad_w2d
 
 
 sample_costs.defvjp(_sample_costs_fwd, _sample_costs_bwd)

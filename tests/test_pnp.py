@@ -461,20 +461,23 @@ def test_bad_inputs_raise_at_trace_time_naming_the_argument(change, message):
             jax.eval_shape(lambda: pnp.monte_carlo_kl(**kw, pose_gt=np.eye(4), pose_star=np.eye(4), rng=jax.random.PRNGKey(0), num_samples=4))
 
 
-@pytest.mark.parametrize("huber", [None, 2.0])
-def test_sample_costs_hand_written_backward_matches_autodiff(huber):
+@pytest.mark.parametrize("huber,num_points", [(None, 40), (2.0, 40), (2.0, 300)])
+def test_sample_costs_hand_written_backward_matches_autodiff(huber, num_points, monkeypatch):
     """pnp_problem.sample_costs (the KL's hot loop, custom VJP) vs autodiff of the plain cost at
-    each pose, in float64, with a padded row, a zero weight, and cotangents of both signs."""
+    each pose, in float64, with a padded row, a zero weight, and cotangents of both signs; with
+    300 points the rows go in blocks of 64 (5 blocks, the last one zero-padded)."""
     from ep2p_jax import pnp_problem as pp
 
+    monkeypatch.setattr(pp, "_BLOCK_PAIRS", 64 * 9)
     with jax.enable_x64(True):
-        data = pp.random_problem(5, 40, noise_px=2.0, outlier_ratio=0.2)
-        w2d = np.random.default_rng(0).uniform(0.2, 2.0, (40, 2))
+        data = pp.random_problem(5, num_points, noise_px=2.0, outlier_ratio=0.2)
+        w2d = np.random.default_rng(0).uniform(0.2, 2.0, (num_points, 2))
         w2d[3] = 0.0
-        valid = np.ones(40, bool)
+        valid = np.ones(num_points, bool)
         valid[7] = False
         prob, centre = pp.make_problem("test", jnp.asarray(data["x2d"]), jnp.asarray(data["x3d"]), jnp.asarray(w2d),
                                        jnp.asarray(data["K"]), jnp.asarray(valid), huber)
+        assert (pp._point_chunks(prob, 9) is None) == (num_points < 128)
         rot0, trans0 = pp.centred_pose("pose", jnp.asarray(data["pose_gt"]), centre, jnp.float64)
         deltas = jnp.asarray(np.random.default_rng(1).normal(0.0, 0.02, (9, 6)))
         rots, transs = jax.vmap(pp.retract, (None, None, 0))(rot0, trans0, deltas)

@@ -1,0 +1,76 @@
+"""Cholesky factorisation and triangular solves of small (6x6, 11x11) matrices, no LAPACK.
+
+On CPU every LAPACK custom call (potrf, trsm, getrf) is a separate opaque kernel that runs one
+matrix at a time under vmap, and its worker threads keep spinning after it returns: one Cholesky
+and one triangular solve inside the Monte-Carlo KL made the following S x N loops, on 2 cores,
+about twice as slow (45 ms instead of 24 ms for 512 samples x 2,730 points). These versions are
+straight-line vector ops (loops unrolled at trace time), which XLA fuses, vectorises over a
+vmapped batch and differentiates like any other op. Intended for n up to ~16: trace size is
+O(n^2) ops.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def cholesky(matrix: jax.Array) -> jax.Array:
+    """Lower factor L of a symmetric positive (semi-)definite f[n, n], L L^T = A.
+
+    Pivots are floored at eps |A_jj| + tiny, so a singular or slightly indefinite input gives a
+    finite factor (as `_spd_solve` always did) instead of LAPACK's NaN.
+    """
+    n = _square("cholesky", matrix)
+    eps, tiny = jnp.finfo(matrix.dtype).eps, jnp.finfo(matrix.dtype).tiny
+    columns = []  # columns[j] f[n]: column j of L, zero above the diagonal
+    for j in range(n):
+        v = matrix[:, j]
+        for k in range(j):
+            v = v - columns[k] * columns[k][j]
+        pivot = jnp.sqrt(jnp.maximum(v[j], eps * jnp.abs(matrix[j, j]) + tiny))
+        columns.append(jnp.where(jnp.arange(n) >= j, v / pivot, 0.0))
+    return jnp.stack(columns, axis=1)
+
+
+def solve_lower(lower: jax.Array, rhs: jax.Array) -> jax.Array:
+    """L^-1 B for lower-triangular L f[n, n] and B f[n] or f[n, k] (forward substitution)."""
+    n = _square("solve_lower", lower)
+    _check_rhs("solve_lower", n, rhs)
+    rows = []
+    for i in range(n):
+        value = rhs[i]
+        for k in range(i):
+            value = value - lower[i, k] * rows[k]
+        rows.append(value / lower[i, i])
+    return jnp.stack(rows, axis=0)
+
+
+def solve_upper(upper: jax.Array, rhs: jax.Array) -> jax.Array:
+    """U^-1 B for upper-triangular U f[n, n] and B f[n] or f[n, k] (back substitution)."""
+    n = _square("solve_upper", upper)
+    _check_rhs("solve_upper", n, rhs)
+    rows = [None] * n
+    for i in reversed(range(n)):
+        value = rhs[i]
+        for k in range(i + 1, n):
+            value = value - upper[i, k] * rows[k]
+        rows[i] = value / upper[i, i]
+    return jnp.stack(rows, axis=0)
+
+
+def spd_solve(matrix: jax.Array, rhs: jax.Array) -> jax.Array:
+    """A^-1 B for a small SPD A f[n, n] (Cholesky with floored pivots, then two substitutions)."""
+    lower = cholesky(matrix)
+    return solve_upper(lower.T, solve_lower(lower, rhs))
+
+
+def _square(name: str, matrix: jax.Array) -> int:
+    if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
+        raise ValueError(f"{name}: expected a square matrix f[n, n], got shape {matrix.shape}")
+    return matrix.shape[0]
+
+
+def _check_rhs(name: str, n: int, rhs: jax.Array) -> None:
+    if rhs.ndim not in (1, 2) or rhs.shape[0] != n:
+        raise ValueError(f"{name}: right-hand side must be f[{n}] or f[{n}, k], got shape {rhs.shape}")
