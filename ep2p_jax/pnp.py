@@ -16,6 +16,7 @@ import lineax as lx
 import optimistix as optx
 
 from ep2p_jax import pnp_problem as pp
+from ep2p_jax import small_linalg
 
 # EPro-PnP runs about 10 LM iterations; 20 leaves room for Huber's slower (IRLS) convergence
 # while capping the vmapped while-loop, which runs to its slowest element (DESIGN.md 6).
@@ -51,30 +52,10 @@ class _LMState(NamedTuple):
 
 
 def _spd_solve(matrix: jax.Array, rhs: jax.Array) -> jax.Array:
-    """A^-1 b for a small SPD A f[n, n], b f[n]: Cholesky and substitutions as short loops of
-    vector ops, no LAPACK call.
-
-    LAPACK calls cost microseconds each on CPU and run one matrix at a time under vmap; the
-    self-initialisation solves thousands of 6x6 and 11x11 systems per batch, which this
-    vectorises instead. Pivots are floored (eps relative), so singular input stays finite.
-    """
-    n = matrix.shape[-1]
-    eps, tiny = jnp.finfo(matrix.dtype).eps, jnp.finfo(matrix.dtype).tiny
-    index = jnp.arange(n)
-
-    def column(j, lower):  # columns >= j of `lower` are still zero
-        v = matrix[:, j] - lower @ lower[j, :]
-        pivot = jnp.sqrt(jnp.maximum(v[j], eps * jnp.abs(matrix[j, j]) + tiny))
-        return lower.at[:, j].set(jnp.where(index >= j, v / pivot, 0.0))
-
-    lower = jax.lax.fori_loop(0, n, column, jnp.zeros_like(matrix))
-    diag = jnp.diagonal(lower)
-    forward = jax.lax.fori_loop(
-        0, n, lambda i, y: y.at[i].set((rhs[i] - lower[i] @ y) / diag[i]), jnp.zeros_like(rhs))
-    upper = lower.T
-    return jax.lax.fori_loop(
-        0, n, lambda k, x: x.at[n - 1 - k].set((forward[n - 1 - k] - upper[n - 1 - k] @ x) / diag[n - 1 - k]),
-        jnp.zeros_like(rhs))
+    """A^-1 b for a small SPD A: `small_linalg.spd_solve` (no LAPACK; pivots floored, so
+    singular input stays finite). LAPACK calls cost microseconds each on CPU and run one matrix
+    at a time under vmap; the self-initialisation solves thousands of 6x6 and 11x11 systems."""
+    return small_linalg.spd_solve(matrix, rhs)
 
 
 def _nearest_rotation(matrix: jax.Array) -> jax.Array:
@@ -164,7 +145,8 @@ def _dlt_pose(x_normalised: jax.Array, points: jax.Array) -> tuple[jax.Array, ja
     rows_v = jnp.concatenate([zeros, homog, -x_normalised[:, 1:] * homog], -1)
     system = jnp.concatenate([rows_u, rows_v], 0)  # [12, 12] acting on P row-major
     lhs, rhs = system[:, :11], -system[:, 11]
-    camera = jnp.append(_spd_solve(lhs.T @ lhs, lhs.T @ rhs), 1.0).reshape(3, 4)
+    normal = small_linalg.transpose_product(lhs, lhs)  # not lhs.T @ lhs: see transpose_product
+    camera = jnp.append(_spd_solve(normal, small_linalg.transpose_product(lhs, rhs)), 1.0).reshape(3, 4)
     det = jnp.dot(camera[0, :3], jnp.cross(camera[1, :3], camera[2, :3]))  # no LAPACK call
     camera = camera * jnp.where(det < 0, -1.0, 1.0)
     rot = _nearest_rotation(camera[:, :3])

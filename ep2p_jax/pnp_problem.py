@@ -9,6 +9,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ep2p_jax import small_linalg
 from ep2p_jax.geometry import make_pose, so3_exp
 
 # Points project with depth max(|z|, z_min): a point behind the camera becomes an ordinary
@@ -114,6 +115,11 @@ def retract(rot, trans, tangent) -> tuple[jax.Array, jax.Array]:
 
 def residuals(prob: Problem, rot, trans) -> jax.Array:
     """e_i = w_i * (pi(R X_i + t) - x_i): f[N, 2]."""
+    return jnp.stack(_residual_parts(prob, rot, trans), -1)
+
+
+def _residual_parts(prob: Problem, rot, trans) -> tuple[jax.Array, jax.Array]:
+    """The two components of `residuals`, each f[N]."""
     # Written out per coordinate (no small matmuls) so XLA fuses it into one loop over points:
     # several times faster on CPU, where this is the solver's and the KL sampler's hot loop.
     x, y, z = (prob.x3d[:, j] for j in range(3))
@@ -124,7 +130,8 @@ def residuals(prob: Problem, rot, trans) -> jax.Array:
     u = k[0, 0] * nx + k[0, 1] * ny + k[0, 2]
     v = k[1, 0] * nx + k[1, 1] * ny + k[1, 2]
     # where, not a product: a zero weight must silence even an overflowing projection.
-    return jnp.where(prob.w2d != 0, prob.w2d * (jnp.stack([u, v], -1) - prob.x2d), 0.0)
+    return tuple(jnp.where(prob.w2d[:, r] != 0, prob.w2d[:, r] * (pixel - prob.x2d[:, r]), 0.0)
+                 for r, pixel in enumerate((u, v)))
 
 
 def robust(sq_norm, huber_delta) -> jax.Array:
@@ -146,8 +153,10 @@ def irls_weight(sq_norm, huber_delta) -> jax.Array:
 
 def point_costs(prob: Problem, rot, trans) -> jax.Array:
     """rho(||e_i||): f[N]."""
-    error = residuals(prob, rot, trans)
-    return robust(jnp.sum(error**2, -1), prob.huber_delta)
+    # per component, never stacked: under the vmap over problems x hypotheses XLA wrote the
+    # stacked [..., N, 2] residuals out and summed them with a dot against ones (4x slower)
+    error_u, error_v = _residual_parts(prob, rot, trans)
+    return robust(error_u**2 + error_v**2, prob.huber_delta)
 
 
 def cost(prob: Problem, rot, trans) -> jax.Array:
@@ -193,7 +202,7 @@ def normal_equations(prob: Problem, rot, trans) -> tuple[jax.Array, jax.Array]:
     weight = irls_weight(jnp.sum(error**2, -1), prob.huber_delta)
     weighted = (weight[:, None, None] * jac).reshape(-1, 6)
     jac = jac.reshape(-1, 6)
-    return weighted.T @ jac, weighted.T @ error.reshape(-1)
+    return small_linalg.transpose_product(weighted, jac), small_linalg.transpose_product(weighted, error.reshape(-1))
 
 
 def _project_batch(prob: Problem, rot, trans):

@@ -65,6 +65,29 @@ def spd_solve(matrix: jax.Array, rhs: jax.Array) -> jax.Array:
     return solve_upper(lower.T, solve_lower(lower, rhs))
 
 
+def transpose_product(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a^T b for a f[R, n], b f[R, m] (or f[R]) as a sum of outer products over the rows.
+
+    For few rows (R <= 64) as a broadcast multiply and a sum (unrolled for R <= 16): under a vmap over thousands
+    of tiny systems (the self-initialisation's 6-point Gauss-Newton Hessians, the DLT normal
+    matrices) a batched dot ran one tiny GEMM at a time, 3x slower. Many rows (the full
+    problem's 2N x 6 Jacobian) stay a GEMM, which is faster there.
+    """
+    if a.ndim != 2 or b.ndim not in (1, 2) or b.shape[0] != a.shape[0]:
+        raise ValueError(f"transpose_product: expected f[R, n] and f[R, m] or f[R], got {a.shape} and {b.shape}")
+    if a.shape[0] > 64:
+        return a.T @ b
+    outer = (lambda r: a[r] * b[r]) if b.ndim == 1 else (lambda r: a[r][:, None] * b[r][None, :])
+    if a.shape[0] <= 16:  # unrolled: plain element-wise adds (XLA turns a reduce into a dot)
+        total = outer(0)
+        for r in range(1, a.shape[0]):
+            total = total + outer(r)
+        return total
+    if b.ndim == 1:
+        return jnp.sum(a * b[:, None], axis=0)
+    return jnp.sum(a[:, :, None] * b[:, None, :], axis=0)
+
+
 def _square(name: str, matrix: jax.Array) -> int:
     if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
         raise ValueError(f"{name}: expected a square matrix f[n, n], got shape {matrix.shape}")

@@ -170,11 +170,14 @@ def test_implicit_gradient_matches_float64_finite_differences(which):
 
         def moved(sign):
             moved_args = list(args)
-            moved_args[which] = args[which] + sign * 1e-4 * direction
+            moved_args[which] = args[which] + sign * 1e-3 * direction
             return np.asarray(solve(*moved_args, K, start))
 
-        # Central differences: truncation ~1e-8 relative, solve tolerance ~1e-13 / 1e-4.
-        finite = (moved(1.0) - moved(-1.0)) / 2e-4
+        # Central differences at h = 1e-3: truncation ~h^2 relative. The solves stop when the
+        # predicted cost decrease is below eps (C + N) ~ 1e-14, i.e. the pose is exact to about
+        # sqrt(1e-14 / |H|) ~ 3e-10, which divided by h stays far below the 1e-4 tolerance (at
+        # h = 1e-4 it did not: 6e-6 against 3e-7 when the two solves took 6 and 11 steps).
+        finite = (moved(1.0) - moved(-1.0)) / 2e-3
         implicit = np.tensordot(jacobian[which], direction, axes=direction.ndim)
         assert np.max(np.abs(implicit - finite)) < 1e-4 * np.max(np.abs(finite))
 

@@ -57,3 +57,14 @@ def test_singular_matrix_gives_a_finite_factor():
 def test_bad_shapes_are_named(call, args, message):
     with pytest.raises(ValueError, match=message):
         call(*(jnp.asarray(a, jnp.float32) for a in args))
+
+
+@pytest.mark.parametrize("rows", [1, 12, 40, 100])  # unrolled, unrolled, broadcast sum, GEMM
+def test_transpose_product_matches_numpy(rows):
+    rng = np.random.default_rng(rows)
+    a, b, v = rng.normal(size=(rows, 6)), rng.normal(size=(rows, 4)), rng.normal(size=rows)
+    with jax.enable_x64(True):
+        np.testing.assert_allclose(small_linalg.transpose_product(jnp.asarray(a), jnp.asarray(b)), a.T @ b, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(small_linalg.transpose_product(jnp.asarray(a), jnp.asarray(v)), a.T @ v, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="transpose_product"):
+        small_linalg.transpose_product(jnp.ones((rows, 6)), jnp.ones((rows + 1, 2)))
