@@ -129,6 +129,30 @@ def _refine(prob: pp.Problem, rot, trans, max_steps: int, linear_solve=jnp.linal
     return jax.lax.while_loop(keep_going, functools.partial(_lm_step, prob, linear_solve), state)
 
 
+def _polish(prob: pp.Problem, state: _LMState, steps: int = 2) -> _LMState:
+    """Undamped Gauss-Newton steps from the LM's end point, each kept unless the cost rises
+    beyond rounding (eps (C + N)).
+
+    LM stops on a cost-decrease test, which in float32 leaves the pose exact only to about
+    sqrt(eps): two starts 1e-7 apart (e.g. rounding in the self-initialisation) then end
+    ~1e-4 apart, and the Monte-Carlo KL around the solution inherits the difference. A
+    Gauss-Newton step is a fixed-point map of the minimum itself, so it pulls both to the same
+    point to near-eps precision.
+    """
+    eps = jnp.finfo(prob.x2d.dtype).eps
+    num_valid = jnp.sum(jnp.any(prob.w2d > 0, -1))
+    for _ in range(steps):
+        gauss_newton, grad = pp.normal_equations(prob, state.rot, state.trans)
+        step = -jnp.linalg.solve(gauss_newton, grad)
+        rot_new, trans_new = pp.retract(state.rot, state.trans, step)
+        cost_new = pp.cost(prob, rot_new, trans_new)
+        keep = (jnp.all(jnp.isfinite(step)) & jnp.isfinite(cost_new)
+                & (cost_new <= state.cost + eps * (jnp.abs(state.cost) + num_valid)))
+        state = state._replace(rot=jnp.where(keep, rot_new, state.rot), trans=jnp.where(keep, trans_new, state.trans),
+                               cost=jnp.where(keep, cost_new, state.cost))
+    return state
+
+
 # ------------------------------------------------------------------------ self-initialisation
 
 
@@ -275,7 +299,7 @@ def solve_pnp(
         rot0, trans0 = _self_initialise(detached, rng)
     else:
         rot0, trans0 = pp.centred_pose("pose_init", pose_init, centre, prob.x2d.dtype)
-    state = _refine(detached, rot0, trans0, max_steps)
+    state = _polish(detached, _refine(detached, rot0, trans0, max_steps))
     num_valid = jnp.sum(jnp.any(prob.w2d > 0, -1))
     success = (
         state.converged & (num_valid >= 4) & jnp.isfinite(state.cost)

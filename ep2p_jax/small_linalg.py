@@ -66,26 +66,27 @@ def spd_solve(matrix: jax.Array, rhs: jax.Array) -> jax.Array:
 
 
 def transpose_product(a: jax.Array, b: jax.Array) -> jax.Array:
-    """a^T b for a f[R, n], b f[R, m] (or f[R]) as a sum of outer products over the rows.
+    """a^T b for a f[R, n], b f[R, m] (or f[R]).
 
-    For few rows (R <= 64) as a broadcast multiply and a sum (unrolled for R <= 16): under a vmap over thousands
-    of tiny systems (the self-initialisation's 6-point Gauss-Newton Hessians, the DLT normal
-    matrices) a batched dot ran one tiny GEMM at a time, 3x slower. Many rows (the full
-    problem's 2N x 6 Jacobian) stay a GEMM, which is faster there.
+    For few rows (R <= 16) as an unrolled sum of outer products: under a vmap over thousands of
+    tiny systems (the self-initialisation's 6-point Gauss-Newton Hessians, the DLT normal
+    matrices, 12 rows each) a batched dot ran one tiny GEMM at a time, 3x slower. More rows
+    (a full problem's 2N x 6 Jacobian) stay a GEMM: faster there, and its rounding does not
+    depend on the surrounding program (a fused reduction's did, which broke the 2-device
+    training test's 1e-4 agreement through the Monte-Carlo KL).
     """
     if a.ndim != 2 or b.ndim not in (1, 2) or b.shape[0] != a.shape[0]:
         raise ValueError(f"transpose_product: expected f[R, n] and f[R, m] or f[R], got {a.shape} and {b.shape}")
-    if a.shape[0] > 64:
+    if a.shape[0] > _UNROLL_ROWS:
         return a.T @ b
     outer = (lambda r: a[r] * b[r]) if b.ndim == 1 else (lambda r: a[r][:, None] * b[r][None, :])
-    if a.shape[0] <= 16:  # unrolled: plain element-wise adds (XLA turns a reduce into a dot)
-        total = outer(0)
-        for r in range(1, a.shape[0]):
-            total = total + outer(r)
-        return total
-    if b.ndim == 1:
-        return jnp.sum(a * b[:, None], axis=0)
-    return jnp.sum(a[:, :, None] * b[:, None, :], axis=0)
+    total = outer(0)
+    for r in range(1, a.shape[0]):  # plain element-wise adds (XLA turns a reduce into a dot)
+        total = total + outer(r)
+    return total
+
+
+_UNROLL_ROWS = 16
 
 
 def _square(name: str, matrix: jax.Array) -> int:

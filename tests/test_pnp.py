@@ -496,3 +496,19 @@ def test_sample_costs_hand_written_backward_matches_autodiff(huber, num_points, 
         got, want = jax.grad(ours)(prob), jax.grad(plain)(prob)
         for name in ("x2d", "x3d", "w2d"):
             np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9, atol=1e-9, err_msg=name)
+
+
+def test_polish_makes_the_solution_independent_of_the_start_rounding():
+    """Two starts 1e-5 m apart on a poorly conditioned problem (96 points, 20 px noise, half
+    outliers, least squares) end at the same pose: LM's cost-decrease stop alone left them
+    2e-3 apart in float32; the final Gauss-Newton steps (pnp._polish) bring them to ~1e-4."""
+    data = pp.random_problem(0, 96, 20.0, 0.5)
+    x2d, x3d = (jnp.asarray(data[k], jnp.float32) for k in ("x2d", "x3d"))
+    K = jnp.asarray(data["K"], jnp.float32)
+    start = _start(data["pose_gt"], 0)
+    nudged = start.copy()
+    nudged[:3, 3] += 1e-5
+    solve = jax.jit(lambda s: pnp.solve_pnp(x2d, x3d, jnp.ones_like(x2d), K, s))
+    first, second = solve(jnp.asarray(start, jnp.float32)), solve(jnp.asarray(nudged, jnp.float32))
+    assert bool(first.success) and bool(second.success)
+    assert float(jnp.max(jnp.abs(first.pose - second.pose))) < 5e-4

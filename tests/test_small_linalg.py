@@ -59,7 +59,7 @@ def test_bad_shapes_are_named(call, args, message):
         call(*(jnp.asarray(a, jnp.float32) for a in args))
 
 
-@pytest.mark.parametrize("rows", [1, 12, 40, 100])  # unrolled, unrolled, broadcast sum, GEMM
+@pytest.mark.parametrize("rows", [1, 12, 16, 17, 100])  # unrolled up to 16 rows, then a GEMM
 def test_transpose_product_matches_numpy(rows):
     rng = np.random.default_rng(rows)
     a, b, v = rng.normal(size=(rows, 6)), rng.normal(size=(rows, 4)), rng.normal(size=rows)
