@@ -114,7 +114,8 @@ def _lm_step(prob: pp.Problem, linear_solve, state: _LMState) -> _LMState:
 def _refine(prob: pp.Problem, rot, trans, max_steps: int, linear_solve=jnp.linalg.solve) -> _LMState:
     """Levenberg-Marquardt from (rot f[3,3], trans f[3]) for at most `max_steps` steps.
 
-    `linear_solve`: LAPACK for the one refinement; `_spd_solve` for the vmapped subsets.
+    `linear_solve`: LAPACK for the one refinement (6x6, one right-hand side: it did not wake
+    the BLAS threads, see small_linalg); `_spd_solve` for the vmapped subsets.
     """
     state = _LMState(
         rot=rot,
@@ -130,24 +131,27 @@ def _refine(prob: pp.Problem, rot, trans, max_steps: int, linear_solve=jnp.linal
 
 
 def _polish(prob: pp.Problem, state: _LMState, steps: int = 2) -> _LMState:
-    """Undamped Gauss-Newton steps from the LM's end point, each kept unless the cost rises
-    beyond rounding (eps (C + N)).
+    """Undamped Gauss-Newton steps from a converged LM end point, each kept only if it is a
+    rounding-level move: the cost does not rise beyond eps (C + N) and the step's predicted
+    decrease is below 100 eps (C + N) (a large one means a flat direction, not a polish).
 
     LM stops on a cost-decrease test, which in float32 leaves the pose exact only to about
     sqrt(eps): two starts 1e-7 apart (e.g. rounding in the self-initialisation) then end
     ~1e-4 apart, and the Monte-Carlo KL around the solution inherits the difference. A
     Gauss-Newton step is a fixed-point map of the minimum itself, so it pulls both to the same
-    point to near-eps precision.
+    point to near-eps precision. Unconverged or stalled solves are left as they are.
     """
     eps = jnp.finfo(prob.x2d.dtype).eps
     num_valid = jnp.sum(jnp.any(prob.w2d > 0, -1))
     for _ in range(steps):
         gauss_newton, grad = pp.normal_equations(prob, state.rot, state.trans)
-        step = -jnp.linalg.solve(gauss_newton, grad)
+        step = -small_linalg.spd_solve(gauss_newton, grad)
+        predicted = -(grad @ step + 0.5 * step @ gauss_newton @ step)
         rot_new, trans_new = pp.retract(state.rot, state.trans, step)
         cost_new = pp.cost(prob, rot_new, trans_new)
-        keep = (jnp.all(jnp.isfinite(step)) & jnp.isfinite(cost_new)
-                & (cost_new <= state.cost + eps * (jnp.abs(state.cost) + num_valid)))
+        tolerance = eps * (jnp.abs(state.cost) + num_valid)
+        keep = (state.converged & jnp.all(jnp.isfinite(step)) & jnp.isfinite(cost_new)
+                & (cost_new <= state.cost + tolerance) & (predicted <= 100.0 * tolerance))
         state = state._replace(rot=jnp.where(keep, rot_new, state.rot), trans=jnp.where(keep, trans_new, state.trans),
                                cost=jnp.where(keep, cost_new, state.cost))
     return state

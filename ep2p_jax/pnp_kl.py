@@ -21,6 +21,7 @@ from ep2p_jax import small_linalg
 # when the Gauss-Newton Hessian underestimates the spread (Huber, few points).
 _DOF = 3.0
 _DIM = 6
+assert float(_DOF).is_integer(), "the chi-square draw below sums _DOF squared normals"
 
 
 class KLTerms(NamedTuple):

@@ -19,7 +19,8 @@ def cholesky(matrix: jax.Array) -> jax.Array:
     """Lower factor L of a symmetric positive (semi-)definite f[n, n], L L^T = A.
 
     Pivots are floored at eps |A_jj| + tiny, so a singular or slightly indefinite input gives a
-    finite factor (as `_spd_solve` always did) instead of LAPACK's NaN.
+    finite factor with a positive diagonal (solves with it stay finite, if large) instead of
+    LAPACK's NaN.
     """
     n = _square("cholesky", matrix)
     eps, tiny = jnp.finfo(matrix.dtype).eps, jnp.finfo(matrix.dtype).tiny
@@ -29,7 +30,10 @@ def cholesky(matrix: jax.Array) -> jax.Array:
         for k in range(j):
             v = v - columns[k] * columns[k][j]
         pivot = jnp.sqrt(jnp.maximum(v[j], eps * jnp.abs(matrix[j, j]) + tiny))
-        columns.append(jnp.where(jnp.arange(n) >= j, v / pivot, 0.0))
+        index = jnp.arange(n)
+        # the diagonal is the (floored) pivot itself, never v_j / pivot, which is 0 or negative
+        # when v_j was floored
+        columns.append(jnp.where(index > j, v / pivot, jnp.where(index == j, pivot, 0.0)))
     return jnp.stack(columns, axis=1)
 
 

@@ -480,7 +480,7 @@ def test_sample_costs_hand_written_backward_matches_autodiff(huber, num_points, 
         valid[7] = False
         prob, centre = pp.make_problem("test", jnp.asarray(data["x2d"]), jnp.asarray(data["x3d"]), jnp.asarray(w2d),
                                        jnp.asarray(data["K"]), jnp.asarray(valid), huber)
-        assert (pp._point_chunks(prob, 9) is None) == (num_points < 128)
+        assert (pp._point_chunks(prob, 9) is None) == (num_points <= 128)
         rot0, trans0 = pp.centred_pose("pose", jnp.asarray(data["pose_gt"]), centre, jnp.float64)
         deltas = jnp.asarray(np.random.default_rng(1).normal(0.0, 0.02, (9, 6)))
         rots, transs = jax.vmap(pp.retract, (None, None, 0))(rot0, trans0, deltas)

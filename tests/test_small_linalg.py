@@ -47,6 +47,9 @@ def test_singular_matrix_gives_a_finite_factor():
     assert np.all(np.isfinite(lower))
     np.testing.assert_allclose(lower[:, 0], v / np.sqrt(v[0]), rtol=1e-5)
     np.testing.assert_allclose(lower @ lower.T, a, rtol=1e-4, atol=1e-3 * np.abs(a).max())
+    assert np.all(np.diagonal(lower) > 0)
+    for rhs in (v, np.ones(6)):  # consistent and inconsistent right-hand sides
+        assert np.all(np.isfinite(np.asarray(small_linalg.spd_solve(jnp.asarray(a, jnp.float32), jnp.asarray(rhs, jnp.float32)))))
 
 
 @pytest.mark.parametrize("call,args,message", [
