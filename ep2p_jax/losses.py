@@ -206,6 +206,7 @@ def kl_loss(rng, point_desc, points, patch_desc, patch_class, pose_gt, K, valid,
     terms = pnp.monte_carlo_kl(x2d, points, w2d, K, pose_gt, pose_star, sample_rng, num_samples,
                                valid=valid, huber_delta=huber_delta)
     position_err, _ = pose_errors(pose_star, pose_gt)
+    used = used & jnp.isfinite(terms.loss)  # NaN: no usable Monte-Carlo draw (see pnp_kl)
     return KLOutput(jnp.where(used, terms.loss, 0.0), jnp.where(used, terms.cost_gt, 0.0), terms.ess, used,
                     position_err)
 

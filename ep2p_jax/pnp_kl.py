@@ -85,9 +85,14 @@ def kl_from_samples(prob: pp.Problem, rot_gt, trans_gt, samples: Samples) -> KLT
     sample_costs = pp.sample_costs(prob, samples.rot, samples.trans)
     finite = jnp.isfinite(samples.log_measure_over_q) & jnp.isfinite(sample_costs)
     log_weights = jnp.where(finite, samples.log_measure_over_q - jnp.where(finite, sample_costs, 0.0), -jnp.inf)
+    # No usable draw (all beyond the principal ball or overflowing, e.g. a near-singular
+    # proposal): there is no estimate. log_z and the loss are then NaN, ess 0, and the
+    # gradients stay finite (the log-sum-exp runs on zeros instead of all -inf).
+    estimated = jnp.any(finite)
+    log_weights = jnp.where(estimated, log_weights, 0.0)
     log_sum = logsumexp(log_weights)
-    log_z = log_sum - jnp.log(float(log_weights.shape[0]))
-    ess = jax.lax.stop_gradient(jnp.exp(2.0 * log_sum - logsumexp(2.0 * log_weights)))
+    log_z = jnp.where(estimated, log_sum - jnp.log(float(log_weights.shape[0])), jnp.nan)
+    ess = jax.lax.stop_gradient(jnp.where(estimated, jnp.exp(2.0 * log_sum - logsumexp(2.0 * log_weights)), 0.0))
     cost_gt = pp.cost(prob, rot_gt, trans_gt)
     return KLTerms(loss=cost_gt + log_z, log_z=log_z, cost_gt=cost_gt, ess=ess)
 

@@ -512,3 +512,24 @@ def test_polish_makes_the_solution_independent_of_the_start_rounding():
     first, second = solve(jnp.asarray(start, jnp.float32)), solve(jnp.asarray(nudged, jnp.float32))
     assert bool(first.success) and bool(second.success)
     assert float(jnp.max(jnp.abs(first.pose - second.pose))) < 5e-4
+
+
+def test_kl_without_a_usable_draw_is_nan_with_finite_gradients():
+    """Every draw dropped (log measure/q = -inf, as for rotations beyond pi): no estimate, so the
+    loss and log_z are NaN and ess 0 (losses.kl_loss then drops the item), gradients finite."""
+    from ep2p_jax import pnp_kl
+
+    data = pp.random_problem(3, 40)
+    x2d, x3d = (jnp.asarray(data[k], jnp.float32) for k in ("x2d", "x3d"))
+    w2d = jnp.ones_like(x2d)
+    prob, centre = pp.make_problem("test", x2d, x3d, w2d, jnp.asarray(data["K"], jnp.float32), None, None)
+    rot, trans = pp.centred_pose("pose", jnp.asarray(data["pose_gt"], jnp.float32), centre, jnp.float32)
+    draws = pnp_kl.Samples(jnp.broadcast_to(rot, (8, 3, 3)), jnp.broadcast_to(trans, (8, 3)), jnp.full((8,), -jnp.inf))
+
+    def loss(p):
+        return pnp_kl.kl_from_samples(p, rot, trans, draws).loss
+
+    terms = pnp_kl.kl_from_samples(prob, rot, trans, draws)
+    assert np.isnan(float(terms.loss)) and np.isnan(float(terms.log_z)) and float(terms.ess) == 0.0
+    grads = jax.grad(lambda p: jnp.where(jnp.isfinite(loss(p)), loss(p), 0.0))(prob)
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in (grads.x2d, grads.x3d, grads.w2d))
