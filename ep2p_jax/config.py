@@ -135,6 +135,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # query's view (the evaluation's retrieval criterion), so that "not in image" and occluded
     # points appear in training as they do in the database at test time.
     config.data.positive_min_coverage = 0.25
+    # Ground-truth visibility (batching.patch_labels): IPR under the query's pose with its own
+    # submap as occluders, keeping points up to this relative depth beyond the opened depth (ours;
+    # the paper's exact test hid 26 % of the truly visible points of the synthetic training items).
+    config.data.label_depth_tolerance = 0.03
     config.data.prefetch = 2  # batches loaded ahead by a background thread
 
     config.model = model_configs.get_config(model_name)

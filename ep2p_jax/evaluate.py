@@ -54,10 +54,16 @@ def output_dir(workdir: str, variant: str) -> str:
 
 
 def _label_fn(config: ml_collections.ConfigDict, stride: int):
-    """Jitted ground truth of the retrieved points under the query's true pose (training labels)."""
+    """Jitted ground truth of the retrieved points under the query's true pose (training labels:
+    the query's own submap as occluders, `data.label_depth_tolerance`)."""
     image_hw = tuple(config.model.image_hw)
-    fn = lambda p, v, pose, K: batching.patch_labels(p, v, pose, K, image_hw=image_hw, stride=stride)  # noqa: E731
-    return jax.jit(jax.vmap(fn, (0, 0, None, None)))
+    tolerance = config.data.label_depth_tolerance
+
+    def fn(points, valid, pose, K, occluders, occluders_valid):
+        return batching.patch_labels(points, valid, pose, K, image_hw=image_hw, stride=stride, occluders=occluders,
+                                     occluders_valid=occluders_valid, depth_tolerance=tolerance)
+
+    return jax.jit(jax.vmap(fn, (0, 0, None, None, None, None)))
 
 
 def _local_pose(pose_cw: np.ndarray, centroid: np.ndarray) -> np.ndarray:
@@ -67,15 +73,19 @@ def _local_pose(pose_cw: np.ndarray, centroid: np.ndarray) -> np.ndarray:
     return pose
 
 
-def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndarray, K: np.ndarray):
-    """(patch correct, counted, pixel correct, counted) over the retrieved points of one query."""
+def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndarray, K: np.ndarray,
+                      query_submap: np.ndarray, num_points: int):
+    """(patch correct, counted, pixel correct, counted, class-0 correct) over the retrieved points
+    of one query; query_submap f[N, 3] world (its own submap: the labels' occluders)."""
     retrieved = np.asarray(out.retrieved)
     anchor = int(retrieved[0])
     offsets = db.centroid[retrieved] - db.centroid[anchor]  # float64
     points = (db.points[retrieved] + offsets[:, None, :]).astype(np.float32)
     valid = db.valid[retrieved]
+    own, own_valid, own_centre = batching.fit_submap(query_submap, num_points, 0)
+    own = np.where(own_valid[:, None], own + (own_centre - db.centroid[anchor]), 0.0).astype(np.float32)
     label, uv = jax.device_get(label_fn(points, valid, _local_pose(pose_gt, db.centroid[anchor]).astype(np.float32),
-                                        K.astype(np.float32)))
+                                        K.astype(np.float32), own, own_valid))
     patch = metrics.patch_accuracy(np.asarray(out.patch_class).reshape(-1), label.reshape(-1), valid.reshape(-1))
     # the trivial classifier that answers "not in image" (class 0) for every point
     baseline = metrics.patch_accuracy(np.zeros(label.size, np.int64), label.reshape(-1), valid.reshape(-1))
@@ -161,7 +171,8 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         retrieved = [int(i) + (index if registration else 0) for i in out.retrieved]
         pose = localize_lib.world_pose_f64(out.pose_local, source.centroid[int(out.retrieved[0])])
         position_err, rotation_err = (float(e) for e in geometry.pose_errors(pose, entry.pose_cw))
-        accuracies = _point_accuracies(out, label_fn, source, entry.pose_cw, K)
+        accuracies = _point_accuracies(out, label_fn, source, entry.pose_cw, K,
+                                       benchmark.load_submap(entry.pointcloud_path), config.model.num_points)
         counts += accuracies
         poses.append(entry.pose_cw)
         Ks.append(K)

@@ -95,6 +95,7 @@ def ipr_mask(
     image_hw: tuple[int, int],
     kernel_size: int = 9,
     valid: jax.Array | None = None,
+    depth_tolerance: float = 0.0,
 ) -> jax.Array:
     """Which points of a submap are visible in the image (paper eq. 2, kernel s = 9).
 
@@ -105,6 +106,9 @@ def ipr_mask(
       image_hw: static (H, W).
       kernel_size: static odd pooling size s.
       valid: optional bool[M]; False marks padding that neither is kept nor occludes.
+      depth_tolerance: static relative slack (ours; 0 = the paper): keep z <= O * (1 + tolerance),
+        so points of the surface that wins a pixel are not hidden by a neighbour a few cm nearer
+        (the ground-truth labels use it, `batching.patch_labels`).
     Returns:
       bool[M]: valid, z > 0, pixel inside the image, and z <= maxpool(minpool(D)) at its pixel.
     """
@@ -113,15 +117,17 @@ def ipr_mask(
     if isinstance(image_hw, list):
         image_hw = tuple(image_hw)
     _check_inputs(points, pose, K, image_hw, kernel_size, valid)
+    if not isinstance(depth_tolerance, (int, float)) or not 0.0 <= depth_tolerance < 1.0:
+        raise ValueError(f"depth_tolerance must be a static float in [0, 1), got {depth_tolerance!r}")
     if valid is None:
         valid = jnp.ones(points.shape[:1], dtype=bool)
     # The mask is piecewise constant in the inputs: no gradient flows, and none is asked of
     # the custom batching rule below.
     points, pose, K = (jax.lax.stop_gradient(a) for a in (points, pose, K))
-    return _batched_kernel(image_hw, kernel_size)(points, pose, K, valid)
+    return _batched_kernel(image_hw, kernel_size, float(depth_tolerance))(points, pose, K, valid)
 
 
-def _visible(points, pose, K, valid, image_hw, kernel_size):
+def _visible(points, pose, K, valid, image_hw, kernel_size, depth_tolerance=0.0):
     height, width = image_hw
     uv, z = geometry.project(points, pose, K)
     flat, inside = pixel_indices(uv, z, image_hw)
@@ -131,11 +137,13 @@ def _visible(points, pose, K, valid, image_hw, kernel_size):
     depth = jnp.full((height * width,), jnp.inf, dtype=z.dtype)
     depth = depth.at[scatter_index].min(z, mode="drop").reshape(height, width)
     opened = max_pool(min_pool(depth, kernel_size), kernel_size).reshape(-1)
+    if depth_tolerance:
+        return inside & (z <= opened[flat] * (1.0 + depth_tolerance))
     return inside & (z <= opened[flat])
 
 
 @functools.lru_cache(maxsize=None)
-def _batched_kernel(image_hw: tuple[int, int], kernel_size: int):
+def _batched_kernel(image_hw: tuple[int, int], kernel_size: int, depth_tolerance: float = 0.0):
     """The jitted kernel for one (image size, kernel), batched by a loop over submaps.
 
     Measured on a 2-core CPU at 1080x1080: XLA's vmapped scatter + pooling costs ~6x one
@@ -144,7 +152,7 @@ def _batched_kernel(image_hw: tuple[int, int], kernel_size: int):
 
     @jax.custom_batching.custom_vmap
     def kernel(points, pose, K, valid):
-        return _visible(points, pose, K, valid, image_hw, kernel_size)
+        return _visible(points, pose, K, valid, image_hw, kernel_size, depth_tolerance)
 
     @kernel.def_vmap
     def _loop_over_batch(axis_size, in_batched, points, pose, K, valid):

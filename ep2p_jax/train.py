@@ -170,7 +170,8 @@ def make_train_step(model: EP2PLoc, optimizer: optax.GradientTransformation, con
     def train_step(state, batch: batching.Batch, rng):
         local_batch = batch.image.shape[0]
         positives = batching.prepare_positives(batch, image_hw=image_hw, budget=config.model.point_budget,
-                                               stride=model.stride)
+                                               stride=model.stride,
+                                               depth_tolerance=config.data.label_depth_tolerance)
         # Keys per global item index, so any device count draws the same randomness.
         first = jax.lax.axis_index(AXIS) * local_batch
         item_rngs = jax.vmap(lambda i: jax.random.fold_in(rng, i))(first + jnp.arange(local_batch))
@@ -225,11 +226,11 @@ def _module_slices(grads) -> dict[str, tuple[int, int]]:
 
 
 def step_cache_key(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> tuple:
-    """What a compiled train step depends on: model, loss, optimizer settings and devices."""
+    """What a compiled train step depends on: model, loss, optimizer and label settings, devices."""
     train = config.train
     return ("step", config_lib.to_json(config.model), config_lib.to_json(config.loss), train.batch_size,
             train.learning_rate, tuple(train.lr_decay_steps), train.warmup_steps, train.pnp_max_steps, train.grad_clip_norm,
-            tuple(d.id for d in mesh.devices.flat))
+            config.data.label_depth_tolerance, tuple(d.id for d in mesh.devices.flat))
 
 
 def compiled_train_step(model, optimizer, config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh):

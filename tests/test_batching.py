@@ -75,6 +75,49 @@ def test_host_centring_keeps_projections(training_set):
     np.testing.assert_allclose(uv_centred, uv_world[:count], atol=2e-3)
     np.testing.assert_allclose(z_centred, z_world[:count], atol=1e-4)
     assert abs(batch.points[0, :count].mean(0)).max() < 1e-3
+    # the query's own submap (the labels' occluders) is in the same frame as the positive
+    own_world = benchmark.load_submap(entry.pointcloud_path)[:NUM_POINTS]
+    own_count = int(batch.query_points_valid[0].sum())
+    assert own_count == min(NUM_POINTS, len(benchmark.load_submap(entry.pointcloud_path)))
+    uv_own, _ = geometry.project(jnp.asarray(own_world), jnp.asarray(entry.pose_cw), jnp.asarray(K))
+    uv_own_centred, _ = geometry.project(jnp.asarray(batch.query_points[0, :own_count]), jnp.asarray(batch.pose_gt[0]),
+                                         jnp.asarray(batch.K[0]))
+    np.testing.assert_allclose(uv_own_centred, uv_own[:own_count], atol=2e-3)
+    assert (batch.query_points[0, own_count:] == 0).all()
+
+
+def test_patch_labels_occluders_and_depth_tolerance():
+    """A wall 2 m in front hides the points behind it only when given as occluders; points a few
+    cm behind a nearer sample of their own surface are visible only with the tolerance."""
+    K = jnp.array([[20.0, 0.0, 15.5], [0.0, 20.0, 15.5], [0.0, 0.0, 1.0]])
+    pose = jnp.eye(4)
+    grid = np.stack(np.meshgrid(np.linspace(-0.7, 0.7, 15), np.linspace(-0.7, 0.7, 15)), -1).reshape(-1, 2)
+    surface = np.concatenate([grid, np.full((len(grid), 1), 4.0)], 1)  # plane z = 4
+    jitter = surface.copy()
+    jitter[:, 2] += 0.05  # a second sampling of the plane, 5 cm behind: same pixels
+    points = jnp.asarray(np.concatenate([surface, jitter]), jnp.float32)
+    valid = jnp.ones(len(points), bool)
+    wall = jnp.asarray(np.concatenate([grid[:, :1] * 0.5 - 0.2, grid[:, 1:] * 0.5, np.full((len(grid), 1), 2.0)], 1),
+                       jnp.float32)  # covers the left part of the view, 2 m nearer
+    kw = dict(image_hw=(32, 32), stride=16, kernel_size=3)
+    exact, _ = batching.patch_labels(points, valid, pose, K, **kw)
+    tolerant, uv = batching.patch_labels(points, valid, pose, K, depth_tolerance=0.03, **kw)
+    occluded, _ = batching.patch_labels(points, valid, pose, K, depth_tolerance=0.03, occluders=wall,
+                                        occluders_valid=jnp.ones(len(grid), bool), **kw)
+    exact, tolerant, occluded = (np.asarray(a) for a in (exact, tolerant, occluded))
+    n = len(grid)
+    assert (exact[:n] > 0).all() and (exact[n:] == 0).all()  # the paper's test: nearest per pixel only
+    assert (tolerant > 0).all()  # 5 cm at 4 m is within 3 %
+    wall_uv, _ = geometry.project(wall, pose, K)
+    covered = np.zeros((32, 32), bool)
+    wall_px = np.round(np.asarray(wall_uv)).astype(int)
+    covered[wall_px[:, 1], wall_px[:, 0]] = True
+    px = np.round(np.asarray(uv)).astype(int)
+    behind = covered[px[:, 1], px[:, 0]]
+    assert behind.sum() > 50 and (~behind).sum() > 50
+    assert (occluded[behind] == 0).all() and (occluded[~behind] == tolerant[~behind]).all()
+    with pytest.raises(ValueError, match="occluders must be"):
+        batching.patch_labels(points, valid, pose, K, occluders=wall, occluders_valid=None, **kw)
 
 
 def test_prepare_positive_labels(training_set):

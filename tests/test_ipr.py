@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from ep2p_jax import ipr
 
 
-def reference_ipr(points, pose, K, image_hw, kernel_size, valid=None):
+def reference_ipr(points, pose, K, image_hw, kernel_size, valid=None, depth_tolerance=0.0):
     """Brute force in float64: explicit windows clipped to the image (= neutral padding)."""
     height, width = image_hw
     points = np.asarray(points, np.float64)
@@ -37,7 +37,7 @@ def reference_ipr(points, pose, K, image_hw, kernel_size, valid=None):
             opened[r, c] = eroded[max(r - half, 0):r + half + 1, max(c - half, 0):c + half + 1].max()
     keep = np.zeros(len(points), bool)
     for i in np.flatnonzero(inside):
-        keep[i] = z[i] <= opened[int(row[i]), int(col[i])]
+        keep[i] = z[i] <= opened[int(row[i]), int(col[i])] * (1.0 + depth_tolerance)
     return keep
 
 
@@ -97,6 +97,23 @@ def test_ipr_removes_the_occluded_wall_behind_the_box():
     kept_fraction_box = keep[(z[:, 2] > 2.9) & (z[:, 2] < 3.4)].mean()
     assert kept_fraction_box > kept_fraction_wall
     assert not keep[z[:, 2] <= 0].any()
+
+
+def test_ipr_depth_tolerance_matches_brute_force():
+    points, pose, K = make_scene(seed=8, image_hw=(48, 64), num_points=2500)
+    args = (points.astype(np.float32), pose.astype(np.float32), K.astype(np.float32), (48, 64), 9)
+    exact = np.asarray(ipr.ipr_mask(*args))
+    got = np.asarray(ipr.ipr_mask(*args, depth_tolerance=0.04))
+    np.testing.assert_array_equal(got, reference_ipr(points, pose, K, (48, 64), 9, depth_tolerance=0.04))
+    z = (points @ pose[:3, :3].T + pose[:3, 3])[:, 2]
+    wall = (z > 7.4) & (z < 8.1)
+    # the tolerance only adds points: wall samples a few cm behind their neighbours come back,
+    # the wall behind the box (3 m nearer) stays hidden
+    assert (got >= exact).all() and got[wall].sum() > exact[wall].sum()
+    box_pixels = got & (z > 2.9) & (z < 3.4)
+    assert box_pixels.sum() > 0
+    with pytest.raises(ValueError, match="depth_tolerance must be a static float"):
+        ipr.ipr_mask(*args, depth_tolerance=1.5)
 
 
 def test_ipr_valid_mask_and_float64():

@@ -47,6 +47,9 @@ class Batch(NamedTuple):
     submap_pose: np.ndarray  # f32[B, 4, 4] pose of the positive's own image, same frame
     submap_K: np.ndarray  # f32[B, 3, 3]
     area: np.ndarray  # i32[B]
+    # the query's own submap in the same frame: the occluders of the labels (`patch_labels`)
+    query_points: np.ndarray  # f32[B, M, 3]
+    query_points_valid: np.ndarray  # bool[B, M]
 
 
 def view_coverage(points: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, image_hw, max_depth: float) -> jax.Array:
@@ -141,6 +144,11 @@ def _load_item(data: TrainingSet, query: int, positive: int):
     _, submap_K = benchmark.load_image(positive_entry.image_path, data.image_hw, positive_entry.K)
     points = benchmark.load_submap(positive_entry.pointcloud_path)
     padded, valid, centre = fit_submap(points, data.num_points, positive)
+    # The query's own submap (everything its camera sees, hidden points included) shifted into
+    # the positive's frame: a positive from behind a wall has no points of that wall, so IPR on
+    # the positive alone would label it visible (measured: 19 % of items mostly mislabelled).
+    own, own_valid, own_centre = fit_submap(benchmark.load_submap(query_entry.pointcloud_path), data.num_points, query)
+    own = np.where(own_valid[:, None], own + (own_centre - centre), 0.0)
 
     def centred(pose):
         pose = np.array(pose, np.float64)
@@ -149,7 +157,7 @@ def _load_item(data: TrainingSet, query: int, positive: int):
 
     return (image, K.astype(np.float32), centred(query_entry.pose_cw).astype(np.float32),
             padded.astype(np.float32), valid, centred(positive_entry.pose_cw).astype(np.float32),
-            submap_K.astype(np.float32), np.int32(data.area_of[query]))
+            submap_K.astype(np.float32), np.int32(data.area_of[query]), own.astype(np.float32), own_valid)
 
 
 def fit_submap(points: np.ndarray, num_points: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -217,28 +225,51 @@ class Positives(NamedTuple):
     num_kept: jax.Array  # i32[] points kept by IPR before the budget
 
 
-def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, *, image_hw, budget: int,
-                     stride: int, kernel_size: int = 9) -> Positives:
+def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, occluders=None, occluders_valid=None,
+                     *, image_hw, budget: int, stride: int, kernel_size: int = 9,
+                     depth_tolerance: float = 0.0) -> Positives:
     """One item: IPR with the submap's own pose (as the database is built), compaction, labels.
 
     Labels: a kept point is in patch c when it projects inside the query image and is visible
-    there (IPR under the query's true pose); otherwise class 0 ("not in image").
+    there (IPR under the query's true pose, with `occluders`, f32[N, 3] in the frame of `points`,
+    also in the depth buffer, and `depth_tolerance`: see `patch_labels`); otherwise class 0.
     """
     centred, valid, mean, num_kept = visible_submap(points, points_valid, submap_pose, submap_K,
                                                     image_hw=image_hw, budget=budget, kernel_size=kernel_size)
     pose = pose_gt.at[:3, 3].add(pose_gt[:3, :3] @ mean)
-    label, uv = patch_labels(centred, valid, pose, K, image_hw=image_hw, stride=stride, kernel_size=kernel_size)
+    if occluders is not None:
+        occluders = jnp.where(occluders_valid[:, None], occluders - mean, 0.0)
+    label, uv = patch_labels(centred, valid, pose, K, image_hw=image_hw, stride=stride, kernel_size=kernel_size,
+                             occluders=occluders, occluders_valid=occluders_valid, depth_tolerance=depth_tolerance)
     return Positives(centred, valid, pose, label, uv, num_kept)
 
 
-def patch_labels(points, valid, pose, K, *, image_hw, stride: int, kernel_size: int = 9):
+def patch_labels(points, valid, pose, K, *, image_hw, stride: int, kernel_size: int = 9, occluders=None,
+                 occluders_valid=None, depth_tolerance: float = 0.0):
     """Ground-truth patch classes of points under a query's true pose: (label i32[M], uv f32[M, 2]).
 
     label = patch class (1 + row * Pw + col) where the point is visible in the query (IPR under
     `pose`), else 0 ("not in image"); uv = the continuous projection. Training and evaluation share it.
+    occluders: optional f32[N, 3] (same frame) with bool[N] valid, e.g. the query's own submap:
+    they enter the depth buffer but get no label, so points behind a surface the query sees are
+    hidden even when that surface is not in `points`. depth_tolerance: `ipr.ipr_mask`'s relative
+    slack; with the paper's exact test two samplings of one surface hide each other at a pixel.
+    Measured on the synthetic default (60 training items, against the rendered depth): occluders
+    and tolerance 0.03 label 2.8 % of in-image points wrongly and miss 0.8 % of the truly visible
+    ones; the positive alone with the exact test 9.5 % and 26 %.
     """
     uv, _ = geometry.project(points, pose, K)
-    visible = ipr.ipr_mask(points, pose, K, image_hw, kernel_size, valid=valid)
+    if occluders is None:
+        visible = ipr.ipr_mask(points, pose, K, image_hw, kernel_size, valid=valid, depth_tolerance=depth_tolerance)
+    else:
+        if occluders.ndim != 2 or occluders.shape[-1] != 3 or occluders_valid is None \
+                or occluders_valid.shape != occluders.shape[:1]:
+            raise ValueError(f"occluders must be f[N, 3] with valid bool[N], got {occluders.shape} and "
+                             f"{None if occluders_valid is None else occluders_valid.shape}")
+        union = jnp.concatenate([points, occluders.astype(points.dtype)], axis=0)
+        union_valid = jnp.concatenate([valid, occluders_valid], axis=0)
+        visible = ipr.ipr_mask(union, pose, K, image_hw, kernel_size, valid=union_valid,
+                               depth_tolerance=depth_tolerance)[: points.shape[0]]
     patch_class, _ = heads.patch_coordinates(uv, image_hw, stride)
     return jnp.where(visible, patch_class, 0), uv
 
@@ -257,9 +288,11 @@ def visible_submap(points, points_valid, submap_pose, submap_K, *, image_hw, bud
     return centred, valid, mean, jnp.sum(keep).astype(jnp.int32)
 
 
-def prepare_positives(batch, *, image_hw, budget: int, stride: int) -> Positives:
+def prepare_positives(batch, *, image_hw, budget: int, stride: int, depth_tolerance: float = 0.0) -> Positives:
     """`prepare_positive` over the batch (device arrays of a `Batch`), one item at a time
-    (lax.map: the same per-item program for any local batch size, see losses.total_loss)."""
-    fn = lambda a: prepare_positive(*a, image_hw=image_hw, budget=budget, stride=stride)  # noqa: E731
+    (lax.map: the same per-item program for any local batch size, see losses.total_loss);
+    the labels' occluders are the queries' own submaps."""
+    fn = lambda a: prepare_positive(*a, image_hw=image_hw, budget=budget, stride=stride,  # noqa: E731
+                                    depth_tolerance=depth_tolerance)
     return jax.lax.map(fn, (batch.points, batch.points_valid, batch.submap_pose, batch.submap_K,
-                            batch.pose_gt, batch.K))
+                            batch.pose_gt, batch.K, batch.query_points, batch.query_points_valid))

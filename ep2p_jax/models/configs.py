@@ -47,7 +47,11 @@ def full() -> ml_collections.ConfigDict:
 
     c.heads = ml_collections.ConfigDict()
     c.heads.classifier_hidden = (64,)  # not given by the paper; one hidden layer keeps M x (P+1) fused
-    c.heads.classifier_cosine_scale = 1.0  # ours: + s * point . patch in the logits (heads.PatchClassifier)
+    # ours: + s * point . patch in the logits (heads.PatchClassifier). With unit descriptors s bounds
+    # the logit margin the similarity can give (2 s); the learned log-scale moves ~lr per step. Fitting
+    # one fixed synthetic batch (patch loss only, 90 steps): in-image patch accuracy 81 % at s = 10,
+    # stuck near 20 % at s = 1 (the old default).
+    c.heads.classifier_cosine_scale = 10.0
     c.heads.pixel_hidden = 256  # two-layer pixel-MLP (paper 3.3); width ours
     c.heads.num_freqs = 6  # NeRF PE L = 6 (paper 3.3)
     c.heads.weight_hidden = 64  # ours
