@@ -113,14 +113,16 @@ def markdown(variants: dict) -> str:
     name, rte, rre = PAPER_REGISTRATION
     lines += [f"| {name} | {rte} | {rre} | |", "",
               "## 2D patch classification and pixel calculation (paper table 4)", "",
-              "| variant | patch accuracy (%) | always \"not in image\" (%) | pixel accuracy (%, within 2 px) |",
-              "|---|---|---|---|"]
+              "| variant | patch accuracy (%) | always \"not in image\" (%) | best patch of in-image points (%) "
+              "| chance (%) | pixel accuracy (%, within 2 px) |",
+              "|---|---|---|---|---|---|"]
     for variant, (results, run) in variants.items():
-        baseline = run.get("patch_accuracy_always_not_in_image")
-        lines.append(f"| {_label(variant)} | {results['patch_accuracy']:.1f} | "
-                     f"{'-' if baseline is None else f'{baseline:.1f}'} | {results['pixel_accuracy']:.1f} |")
+        extra = [run.get(key) for key in ("patch_accuracy_always_not_in_image", "patch_accuracy_in_image",
+                                          "patch_chance_in_image")]
+        extra = " | ".join("-" if value is None else f"{value:.1f}" for value in extra)
+        lines.append(f"| {_label(variant)} | {results['patch_accuracy']:.1f} | {extra} | {results['pixel_accuracy']:.1f} |")
     name, patch, pixel = PAPER_ACCURACY
-    lines += [f"| {name} | {patch} | - | {pixel} |", ""]
+    lines += [f"| {name} | {patch} | - | - | - | {pixel} |", ""]
     if "main" in variants and variants["main"][0]["global_recall_at_k"].get("1") is not None:
         recall = variants["main"][0]["global_recall_at_k"]
         ks = ("1", "2", "4", "8", "16", "25")

@@ -75,8 +75,10 @@ def _local_pose(pose_cw: np.ndarray, centroid: np.ndarray) -> np.ndarray:
 
 def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndarray, K: np.ndarray,
                       query_submap: np.ndarray, num_points: int):
-    """(patch correct, counted, pixel correct, counted, class-0 correct) over the retrieved points
-    of one query; query_submap f[N, 3] world (its own submap: the labels' occluders)."""
+    """(patch correct, counted, pixel correct, counted, class-0 correct, best patch correct, in-image
+    counted) over the retrieved points of one query; query_submap f[N, 3] world (its own submap:
+    the labels' occluders). "best patch": the most likely patch (class >= 1) of the points truly
+    in the image, what the thresholded patch accuracy hides while it sits at class 0 (chance 1 / P)."""
     retrieved = np.asarray(out.retrieved)
     anchor = int(retrieved[0])
     offsets = db.centroid[retrieved] - db.centroid[anchor]  # float64
@@ -95,7 +97,9 @@ def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndar
     predicted_uv[np.asarray(out.match_index)[matched]] = np.asarray(out.x2d)[matched]
     has_prediction[np.asarray(out.match_index)[matched]] = True
     pixel = metrics.pixel_accuracy(predicted_uv, has_prediction, uv.reshape(-1, 2), (label > 0).reshape(-1))
-    return patch + pixel + baseline[:1]
+    in_image = valid.reshape(-1) & (label.reshape(-1) > 0)
+    best = (int(np.sum(in_image & (np.asarray(out.best_patch).reshape(-1) == label.reshape(-1)))), int(in_image.sum()))
+    return patch + pixel + baseline[:1] + best
 
 
 def view_covers(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config) -> np.ndarray:
@@ -164,7 +168,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
 
     run(0, queries[0][1])  # compile outside the timed loop (runtime = loading to pose, warm)
     rows, poses, Ks, distances = [], [], [], []
-    counts = np.zeros(5, np.int64)  # patch correct, counted, pixel correct, counted, class-0 correct
+    counts = np.zeros(7, np.int64)  # as _point_accuracies returns
     for index, (area, entry) in enumerate(tqdm(queries, desc=f"evaluate {variant}", disable=not progress)):
         out, K, seconds = run(index, entry)
         source = database_lib.subset(candidates, index) if registration else db
@@ -194,7 +198,10 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     results = summarise(rows, test_areas, counts, candidates, recall_at_k)
     out_dir = output_dir(workdir, variant)
     meta = {"variant": variant, "checkpoint_step": step,
-            "patch_accuracy_always_not_in_image": metrics.ratio(counts[4], counts[1]), "workdir": os.path.abspath(workdir),
+            "patch_accuracy_always_not_in_image": metrics.ratio(counts[4], counts[1]),
+            "patch_accuracy_in_image": metrics.ratio(counts[5], counts[6]),
+            "patch_chance_in_image": 100.0 / int(np.prod(EP2PLoc(config.model).patch_grid(image_hw))),
+            "workdir": os.path.abspath(workdir),
             "eval": config.eval.to_dict(), "database_submaps": db.size, "benchmark_root": os.path.abspath(root)}
     eval_report.write_variant(out_dir, results, rows, meta)
     eval_report.write_plots(out_dir, rows, results, db, queries, config)

@@ -67,6 +67,7 @@ class LocalizeOutput(NamedTuple):
     x3d: jax.Array  # f32[C, 3] point in the anchor frame
     w2d: jax.Array  # f32[C, 2] learned weight
     match_valid: jax.Array  # bool[C]
+    best_patch: jax.Array  # i32[k, B] most likely patch (class >= 1) were the point in the image
 
 
 # ---------------------------------------------------------------------------- stages
@@ -152,7 +153,8 @@ class Stages(NamedTuple):
     benchmarks/localize.py for the per-stage latency)."""
 
     encode: Callable  # (params, pixels) -> ImageEncoding
-    classify: Callable  # (params, point_desc f32[k, B, D], patch_desc) -> (class i32[k*B], p_in_image f32[k*B])
+    classify: Callable  # (params, point_desc f32[k, B, D], patch_desc)
+    #                      -> (class i32[k*B], p_in_image f32[k*B], best patch i32[k*B])
     match: Callable  # (params, patch_desc, point_desc f32[k*B, D], class, p_in_image, valid)
     #                   -> (match_index i32[C], x2d f32[C, 2], w2d f32[C, 2], match_valid bool[C])
     solve: Callable  # (x2d, x3d, w2d, valid, K) -> (pose_local, cost, success)
@@ -172,9 +174,10 @@ def make_stages(model: EP2PLoc, huber_delta: float) -> Stages:
         # one submap at a time: memory B x (P + 1), not k B x (P + 1)
         def one(desc):
             logits = model.apply(params, desc, patch_desc, method=EP2PLoc.classify_patches)
-            return jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - jax.nn.softmax(logits, -1)[:, 0]
-        patch_class, in_image_prob = jax.lax.map(one, point_desc)
-        return patch_class.reshape(-1), in_image_prob.reshape(-1)
+            best = jnp.argmax(logits[:, 1:], -1).astype(jnp.int32) + 1
+            return jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - jax.nn.softmax(logits, -1)[:, 0], best
+        patch_class, in_image_prob, best_patch = jax.lax.map(one, point_desc)
+        return patch_class.reshape(-1), in_image_prob.reshape(-1), best_patch.reshape(-1)
 
     def match(params, patch_desc, point_desc, patch_class, in_image_prob, valid):
         candidate = valid & (patch_class > 0)
@@ -213,7 +216,8 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
         retrieved, global_dist = retrieve(image.global_desc, db, top_k)
         points, valid, point_desc = gather_retrieved(db, retrieved)
         k, budget = retrieved.shape[0], db.points.shape[1]
-        patch_class, in_image_prob = stages.classify(params, point_desc.reshape(k, budget, -1), image.patch_desc)
+        patch_class, in_image_prob, best_patch = stages.classify(params, point_desc.reshape(k, budget, -1),
+                                                                 image.patch_desc)
         match_index, x2d, w2d, match_valid = stages.match(params, image.patch_desc, point_desc, patch_class,
                                                           in_image_prob, valid)
         x3d = points[match_index]
@@ -227,7 +231,7 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
             inliers=reprojection_inliers(pose_local, x2d, x3d, match_valid, K), cost=cost, success=success,
             num_correspondences=jnp.sum(match_valid).astype(jnp.int32), global_dist=global_dist,
             patch_class=patch_class.reshape(k, budget), match_index=match_index, x2d=x2d, x3d=x3d, w2d=w2d,
-            match_valid=match_valid)
+            match_valid=match_valid, best_patch=best_patch.reshape(k, budget))
 
     return jax.jit(core)
 

@@ -3,10 +3,14 @@ exactly the results.json keys of DESIGN.md section 8; the registration variant s
 
 import csv
 import json
+import types
 
+import jax
+import numpy as np
 import pytest
 
 from ep2p_jax import evaluate, metrics
+from ep2p_jax.data import batching
 from _eval_helpers import copy_workdir
 from conftest import tiny_config
 
@@ -58,6 +62,9 @@ def test_per_query_csv_plots_and_markdown(evaluated):
     run = json.loads((workdir / "eval" / "run.json").read_text())
     baseline = run["patch_accuracy_always_not_in_image"]
     assert 0 <= baseline <= 100 and f"| {baseline:.1f} |" in text
+    in_image, chance = run["patch_accuracy_in_image"], run["patch_chance_in_image"]
+    assert 0 <= in_image <= 100 and chance == pytest.approx(100.0 / 16)  # tiny: 4 x 4 patches
+    assert f"| {baseline:.1f} | {in_image:.1f} | {chance:.1f} |" in text
     assert (workdir / "eval" / "database").is_dir()
 
 
@@ -81,3 +88,32 @@ def test_variant_names_and_a_config_of_another_model_is_an_error(evaluated):
     other = evaluate.with_overrides(config, [("model.descriptor_dim", 16)])
     with pytest.raises(ValueError, match="model differs"):
         evaluate.evaluate(other, str(workdir), progress=False)
+
+
+def test_point_accuracies_hand_checkable_case():
+    """Two retrieved submaps of 4 points seen by an identity camera: labels from projection, the
+    query's own submap hides one of them; counts checked by hand."""
+    K = np.array([[10.0, 0.0, 15.5], [0.0, 10.0, 15.5], [0.0, 0.0, 1.0]])
+    # pixels (u, v) = (15.5 + 10 x / z, ...): x = -1.5 -> u = 0.5 (patch column 0), x = 0.5 -> u = 20.5 (column 1)
+    first = np.array([[-1.0, -1.0, 1.0], [0.5, -1.0, 1.0], [-1.0, 0.5, 1.0], [0.0, 0.0, -1.0]])  # last behind
+    second = np.array([[0.5, 0.5, 1.0], [5.0, 0.0, 1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # outside, padding
+    db = types.SimpleNamespace(points=np.stack([first, second]).astype(np.float32),
+                               valid=np.array([[True] * 4, [True, True, False, False]]),
+                               centroid=np.zeros((2, 3)))
+    occluder = np.array([[0.25, 0.25, 0.5]])  # in front of (0.5, 0.5, 1): both at pixel (20.5, 20.5)
+    fn = jax.vmap(lambda p, v, pose, k, o, ov: batching.patch_labels(  # 2 x 2 patches of 16 px
+        p, v, pose, k, image_hw=(32, 32), stride=16, kernel_size=1, occluders=o, occluders_valid=ov,
+        depth_tolerance=0.03), (0, 0, None, None, None, None))
+    out = types.SimpleNamespace(
+        retrieved=np.array([0, 1]),
+        patch_class=np.array([[1, 0, 3, 0], [4, 0, 0, 0]]),  # point 1 wrongly "not in image"
+        best_patch=np.array([[1, 2, 4, 1], [4, 1, 1, 1]]),  # best in-image patch: right for 2 of 3
+        match_index=np.array([0]), x2d=np.array([[5.5, 5.5]]), match_valid=np.array([True]))
+    counts = evaluate._point_accuracies(out, fn, db, np.eye(4), K, occluder, 4)
+    # labels: [1, 2, 3, 0] and [occluded -> 0, outside 0]; 6 valid points, 3 in the image
+    # patch: right for 1, 3 and 0 (behind) of the first, 0 (outside) of the second -> 4 of 6 (the
+    # occluded point predicted 4 counts wrong); class 0 right: 3 of 6; pixel: point 0 projects to
+    # (5.5, 5.5), matched there: 1 of 3; best patch: 1 and 2 right, 3 (predicted 4) wrong -> 2 of 3
+    assert tuple(counts) == (4, 6, 1, 3, 3, 2, 3)
+    without_occluder = evaluate._point_accuracies(out, fn, db, np.eye(4), K, np.array([[0.0, 0.0, -5.0]]), 4)
+    assert tuple(without_occluder) == (5, 6, 1, 4, 2, 3, 4)  # the hidden point counts as in the image
