@@ -137,7 +137,8 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.data.positive_min_coverage = 0.25
     # Ground-truth visibility (batching.patch_labels): IPR under the query's pose with its own
     # submap as occluders, keeping points up to this relative depth beyond the opened depth (ours;
-    # the paper's exact test hid 26 % of the truly visible points of the synthetic training items).
+    # with the occluders the paper's exact test hid 26 % of the truly visible points of 60 synthetic
+    # training items, the tolerance 0.8 %).
     config.data.label_depth_tolerance = 0.03
     config.data.prefetch = 2  # batches loaded ahead by a background thread
 

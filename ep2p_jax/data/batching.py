@@ -146,7 +146,7 @@ def _load_item(data: TrainingSet, query: int, positive: int):
     padded, valid, centre = fit_submap(points, data.num_points, positive)
     # The query's own submap (everything its camera sees, hidden points included) shifted into
     # the positive's frame: a positive from behind a wall has no points of that wall, so IPR on
-    # the positive alone would label it visible (measured: 19 % of items mostly mislabelled).
+    # the positive alone would label it visible (measured: 14 of 60 items mostly mislabelled).
     own, own_valid, own_centre = fit_submap(benchmark.load_submap(query_entry.pointcloud_path), data.num_points, query)
     own = np.where(own_valid[:, None], own + (own_centre - centre), 0.0)
 
@@ -256,7 +256,7 @@ def patch_labels(points, valid, pose, K, *, image_hw, stride: int, kernel_size: 
     slack; with the paper's exact test two samplings of one surface hide each other at a pixel.
     Measured on the synthetic default (60 training items, against the rendered depth): occluders
     and tolerance 0.03 label 2.8 % of in-image points wrongly and miss 0.8 % of the truly visible
-    ones; the positive alone with the exact test 9.5 % and 26 %.
+    ones; occluders with the exact test 1.5 % and 26 %; the positive alone 12.8 % and 17 %.
     """
     uv, _ = geometry.project(points, pose, K)
     if occluders is None:
