@@ -84,8 +84,7 @@ def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndar
     offsets = db.centroid[retrieved] - db.centroid[anchor]  # float64
     points = (db.points[retrieved] + offsets[:, None, :]).astype(np.float32)
     valid = db.valid[retrieved]
-    own, own_valid, own_centre = batching.fit_submap(query_submap, num_points, 0)
-    own = np.where(own_valid[:, None], own + (own_centre - db.centroid[anchor]), 0.0).astype(np.float32)
+    own, own_valid = batching.submap_in_frame(query_submap, num_points, 0, db.centroid[anchor])
     label, uv = jax.device_get(label_fn(points, valid, _local_pose(pose_gt, db.centroid[anchor]).astype(np.float32),
                                         K.astype(np.float32), own, own_valid))
     patch = metrics.patch_accuracy(np.asarray(out.patch_class).reshape(-1), label.reshape(-1), valid.reshape(-1))
@@ -156,7 +155,8 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     candidates = database_lib.concatenate([build(area, "test") for area in test_areas]) if registration else db
     arrays = None if registration else database_lib.device_arrays(db)
     localize = localize_lib.make_localize(config, params)
-    label_fn = _label_fn(config, EP2PLoc(config.model).stride)
+    model = EP2PLoc(config.model)
+    label_fn = _label_fn(config, model.stride)
     image_hw = tuple(config.model.image_hw)
 
     def run(index, entry):
@@ -200,7 +200,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     meta = {"variant": variant, "checkpoint_step": step,
             "patch_accuracy_always_not_in_image": metrics.ratio(counts[4], counts[1]),
             "patch_accuracy_in_image": metrics.ratio(counts[5], counts[6]),
-            "patch_chance_in_image": 100.0 / int(np.prod(EP2PLoc(config.model).patch_grid(image_hw))),
+            "patch_chance_in_image": 100.0 / int(np.prod(model.patch_grid(image_hw))),
             "workdir": os.path.abspath(workdir),
             "eval": config.eval.to_dict(), "database_submaps": db.size, "benchmark_root": os.path.abspath(root)}
     eval_report.write_variant(out_dir, results, rows, meta)

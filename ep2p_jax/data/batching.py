@@ -144,11 +144,11 @@ def _load_item(data: TrainingSet, query: int, positive: int):
     _, submap_K = benchmark.load_image(positive_entry.image_path, data.image_hw, positive_entry.K)
     points = benchmark.load_submap(positive_entry.pointcloud_path)
     padded, valid, centre = fit_submap(points, data.num_points, positive)
-    # The query's own submap (everything its camera sees, hidden points included) shifted into
-    # the positive's frame: a positive from behind a wall has no points of that wall, so IPR on
-    # the positive alone would label it visible (measured: 14 of 60 items mostly mislabelled).
-    own, own_valid, own_centre = fit_submap(benchmark.load_submap(query_entry.pointcloud_path), data.num_points, query)
-    own = np.where(own_valid[:, None], own + (own_centre - centre), 0.0)
+    # The query's own submap (everything its camera sees, hidden points included) in the
+    # positive's frame: a positive from behind a wall has no points of that wall, so IPR on the
+    # positive alone would label it visible (measured: 14 of 60 items mostly mislabelled).
+    own, own_valid = submap_in_frame(benchmark.load_submap(query_entry.pointcloud_path), data.num_points, query,
+                                     centre)
 
     def centred(pose):
         pose = np.array(pose, np.float64)
@@ -157,7 +157,7 @@ def _load_item(data: TrainingSet, query: int, positive: int):
 
     return (image, K.astype(np.float32), centred(query_entry.pose_cw).astype(np.float32),
             padded.astype(np.float32), valid, centred(positive_entry.pose_cw).astype(np.float32),
-            submap_K.astype(np.float32), np.int32(data.area_of[query]), own.astype(np.float32), own_valid)
+            submap_K.astype(np.float32), np.int32(data.area_of[query]), own, own_valid)
 
 
 def fit_submap(points: np.ndarray, num_points: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -175,6 +175,14 @@ def fit_submap(points: np.ndarray, num_points: int, seed: int) -> tuple[np.ndarr
     padded = np.zeros((num_points, 3))
     padded[: min(num_points, len(points))] = points[:num_points] - centre
     return padded.astype(np.float32), valid, centre
+
+
+def submap_in_frame(points: np.ndarray, num_points: int, seed: int, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`fit_submap`, then expressed relative to another frame's origin f64[3] (not its own mean):
+    (points f32[M, 3] = world - origin, 0 in padding; valid bool[M]). The labels' occluders."""
+    fitted, valid, centre = fit_submap(points, num_points, seed)
+    shifted = np.where(valid[:, None], fitted + (centre - origin), 0.0)
+    return shifted.astype(np.float32), valid
 
 
 def iterate_batches(data: TrainingSet, seed: int, batch_size: int, start_step: int, num_steps: int,
