@@ -34,7 +34,8 @@ def measure(config_name: str, steps: int) -> dict:
     train_areas, _ = train.resolve_areas(config)
     data = batching.build_training_set(config.data.root, config.data.split_dir, train_areas,
                                        tuple(config.model.image_hw), config.model.num_points,
-                                       config.data.visible_distance, config.data.positive_min_coverage)
+                                       config.data.visible_distance, config.data.positive_min_coverage,
+                                       splits=tuple(config.data.train_splits))
     mesh = train.make_mesh(1)
     model, optimizer, state = train.create_state(config, jax.random.PRNGKey(0))
     state = train.replicate(state, mesh)

@@ -140,6 +140,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # with the occluders the paper's exact test hid 26 % of the truly visible points of 60 synthetic
     # training items, the tolerance 0.8 %).
     config.data.label_depth_tolerance = 0.03
+    # the split files of the training areas that training reads ("train", "test"); at test
+    # time only the test areas' files are used (database = _train, queries = _test)
+    config.data.train_splits = ("train",)
     config.data.prefetch = 2  # batches loaded ahead by a background thread
 
     config.model = model_configs.get_config(model_name)

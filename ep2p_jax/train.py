@@ -383,7 +383,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         raise ValueError(f"train.batch_size={config.train.batch_size} is not divisible by {mesh.size} devices")
     data = batching.build_training_set(
         config.data.root, config.data.split_dir, train_areas, tuple(config.model.image_hw),
-        config.model.num_points, config.data.visible_distance, config.data.positive_min_coverage, config.seed)
+        config.model.num_points, config.data.visible_distance, config.data.positive_min_coverage, config.seed,
+        splits=tuple(config.data.get("train_splits", ("train",))))
 
     # -- model, optimizer, state (restored when the workdir has a checkpoint)
     root_rng = jax.random.PRNGKey(config.seed)

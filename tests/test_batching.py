@@ -150,3 +150,15 @@ def test_training_set_needs_two_areas(tiny_benchmark):
         batching.build_training_set(tiny_benchmark, "files", ["area_1"], IMAGE_HW, NUM_POINTS, 10.0, 0.25)
     with pytest.raises(ValueError, match="batch_size must be >= 2"):
         batching.batch_indices(batching.TrainingSet((), ("a", "b"), np.zeros(0, np.int32), (), IMAGE_HW, 8), 0, 0, 1)
+
+
+def test_training_set_can_read_the_test_splits_of_training_areas(tiny_benchmark, training_set):
+    areas = training_set.area_names
+    both = batching.build_training_set(tiny_benchmark, "files", areas, IMAGE_HW, NUM_POINTS, 10.0, 0.25,
+                                       splits=("train", "test"))
+    expected = [e.image_path for a in areas for s in ("train", "test") for e in benchmark.read_split(tiny_benchmark, "files", a, s)]
+    assert [e.image_path for e in both.entries] == expected and len(both.entries) > len(training_set.entries)
+    for query, candidates in enumerate(both.positives):
+        assert query in candidates and (both.area_of[candidates] == both.area_of[query]).all()
+    with pytest.raises(ValueError, match="splits must be"):
+        batching.build_training_set(tiny_benchmark, "files", areas, IMAGE_HW, NUM_POINTS, 10.0, 0.25, splits=("val",))

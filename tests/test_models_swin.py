@@ -170,3 +170,19 @@ def test_tiny_encoder_runs_at_any_size(tiny_encoder, image_hw):
     assert desc.shape == (grid[0] * grid[1], configs.tiny().descriptor_dim)
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, rtol=1e-5)
     assert np.std(desc, axis=0).mean() > 1e-3  # patches differ
+
+
+def test_absolute_position_embedding_is_added_to_the_tokens(tiny_encoder):
+    plain, params = tiny_encoder
+    assert "absolute_pos_embed" not in params["params"]  # off by default, as in Swin-S
+    encoder = plain.clone(absolute_position=True)
+    image = np.random.default_rng(4).uniform(-1, 1, (64, 64, 3)).astype(np.float32)
+    ape = testing.random_params(encoder, jax.ShapeDtypeStruct((64, 64, 3), jnp.float32))["params"]
+    assert ape["absolute_pos_embed"].shape == (16, 16, 8)  # one per 4x4 token, embed_dim channels
+    apply = jax.jit(encoder.apply)
+    zero = {"params": {**params["params"], "absolute_pos_embed": jnp.zeros((16, 16, 8))}}
+    # a zero embedding is the plain encoder; a non-zero one changes every image's descriptors
+    np.testing.assert_allclose(np.asarray(apply(zero, image)), np.asarray(jax.jit(plain.apply)(params, image)),
+                               atol=1e-6)
+    moved = {"params": {**params["params"], "absolute_pos_embed": ape["absolute_pos_embed"]}}
+    assert np.abs(np.asarray(apply(moved, image)) - np.asarray(apply(zero, image))).max() > 1e-3

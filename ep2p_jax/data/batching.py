@@ -67,14 +67,18 @@ def view_coverage(points: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, image_
 
 
 def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num_points: int,
-                       visible_distance: float, min_coverage: float, seed: int = 0) -> TrainingSet:
-    """Read `<area>_train.txt` of every area and find each query's candidate positives."""
+                       visible_distance: float, min_coverage: float, seed: int = 0,
+                       splits: Sequence[str] = ("train",)) -> TrainingSet:
+    """Read `<area>_<split>.txt` of every area and split and find each query's candidate
+    positives (among the submaps of the same area, every split read)."""
+    if not splits or any(split not in ("train", "test") for split in splits) or len(set(splits)) != len(splits):
+        raise ValueError(f"splits must be distinct names among 'train' and 'test', got {list(splits)}")
     if len(areas) < 2:
         raise ValueError(f"training needs at least 2 areas (negatives come from other areas), got {list(areas)}")
     rng = np.random.default_rng(seed)
     entries, area_of, positives = [], [], []
     for area_index, area in enumerate(areas):
-        area_entries = benchmark.read_split(root, split_dir, area, "train")
+        area_entries = [entry for split in splits for entry in benchmark.read_split(root, split_dir, area, split)]
         first = len(entries)
         samples, poses, Ks, sizes = [], [], [], []
         for entry in area_entries:

@@ -25,6 +25,7 @@ def full() -> ml_collections.ConfigDict:
     c.image.window = 32  # paper section 3.1 (Swin-S default is 7); 4 stages -> g = 32
     c.image.patch_norm = True  # ours: per-image normalisation over patches before the head (swin.SwinEncoder); False = plain
     c.image.layer_scale = 0.1  # ours: LayerScale init of every block (swin.SwinBlock); 0 = plain Swin blocks
+    c.image.absolute_position = False  # Swin's `ape` option (off in Swin-S)
 
     c.point = ml_collections.ConfigDict()
     c.point.voxel_size = 0.05  # metres; our choice: ~1.5x the ~3 cm spacing of 65,536 pts on a room view
@@ -34,6 +35,7 @@ def full() -> ml_collections.ConfigDict:
     c.point.enc_dim = 32  # FPT ENC_DIM (centroid position embedding)
     c.point.num_heads = 8  # FPT LightweightSelfAttentionLayer default
     c.point.first_kernel_size = 5  # FPT attn0p1 kernel
+    c.point.coordinate_scale = 0.0  # ours: > 0 feeds centred coordinates / scale (metres) to the encoder; 0 = off
     # voxels per level (5, 10, 20, 40, 80 cm): level 0 holds every point; the rest ~1.7-3.3x the
     # counts measured on a 8x6x3 m room scan of 24,576 points (18148, 9760, 3157, 856, 231;
     # benchmarks/model.py), i.e. room for ~150 m2 of visible surface. Static shapes make the

@@ -83,7 +83,8 @@ def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
     """The Swin image encoder of a model config."""
     return swin.SwinEncoder(embed_dim=c.image.embed_dim, depths=tuple(c.image.depths),
                             num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=c.descriptor_dim,
-                            layer_scale=c.image.layer_scale, patch_norm=c.image.patch_norm)
+                            layer_scale=c.image.layer_scale, patch_norm=c.image.patch_norm,
+                            absolute_position=c.image.get("absolute_position", False))
 
 
 def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastPointTransformer:
@@ -92,7 +93,8 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
     return point_transformer.FastPointTransformer(
         voxel_size=p.voxel_size, layers=tuple(p.layers), planes=tuple(p.planes), init_dim=p.init_dim,
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
-        out_dim=c.descriptor_dim, voxel_budgets=tuple(p.voxel_budgets))
+        out_dim=c.descriptor_dim, voxel_budgets=tuple(p.voxel_budgets),
+        coordinate_scale=p.get("coordinate_scale", 0.0))
 
 
 class EP2PLoc(nn.Module):

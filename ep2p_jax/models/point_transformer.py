@@ -142,6 +142,9 @@ class FastPointTransformer(nn.Module):
     first_kernel_size: int = 5
     out_dim: int = 128
     voxel_budgets: Sequence[int] = (24576, 12288, 6144, 3072, 1536)
+    # ours: > 0 adds the (centred) coordinates / coordinate_scale to the per-point input of the
+    # position MLP, so descriptors know where in the submap a point lies; 0 = FPT's offsets only
+    coordinate_scale: float = 0.0
 
     def _blocks(self, stage: int, feats, level: _Level):
         for _ in range(self.layers[stage]):
@@ -172,6 +175,8 @@ class FastPointTransformer(nn.Module):
         l1 = _Level(level0, centroids, counts, 1, self.first_kernel_size)
         point_offsets = (scaled - centroids[point_to_voxel]) * point_valid[:, None]
         pos_embs = point_offsets
+        if self.coordinate_scale > 0:
+            pos_embs = jnp.concatenate([point_offsets, points * (point_valid[:, None] / self.coordinate_scale)], -1)
         for _ in range(2):  # enc_mlp: (Linear, BN, Tanh) x 2
             pos_embs = jnp.tanh(MaskedNorm()(nn.Dense(self.enc_dim)(pos_embs), point_valid))
         voxel_feats, _ = voxels.segment_mean(pos_embs, point_to_voxel, point_valid, budgets[0])

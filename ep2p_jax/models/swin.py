@@ -191,6 +191,7 @@ class SwinEncoder(nn.Module):
     balanced_windows: bool = True  # see the module docstring; False = plain Swin padding
     layer_scale: float = 0.0  # LayerScale (Touvron et al. 2021) init of every block; 0 = plain Swin
     patch_norm: bool = False  # normalise each channel over the image's patches before the head (ours)
+    absolute_position: bool = False  # Swin's `ape`: a learned embedding per 4x4 token added after patch embedding
 
     @property
     def stride(self) -> int:
@@ -204,6 +205,8 @@ class SwinEncoder(nn.Module):
         image = jnp.pad(image, ((0, -h % 4), (0, -w % 4), (0, 0)))
         x = nn.Conv(self.embed_dim, (4, 4), strides=(4, 4), padding="VALID", name="patch_embed")(image[None])[0]
         x = nn.LayerNorm(epsilon=1e-5)(x)
+        if self.absolute_position:  # sized by the image: one config, one image size
+            x = x + self.param("absolute_pos_embed", nn.initializers.truncated_normal(0.02), x.shape)
         for stage, (depth, heads) in enumerate(zip(self.depths, self.num_heads)):
             if stage > 0:
                 x = PatchMerging()(x)
