@@ -26,6 +26,9 @@ def get_config():
     config.data.root = "data/synthetic_default"
     config.data.synthetic_preset = "default"
     config.data.visible_distance = 10.0  # indoor synthetic areas, like 2D-3D-S (DESIGN.md 4)
+    # all 509 images of the 4 training areas, not only their 218 _train lines: the _test lines of
+    # training areas are never queries or database, and from scratch the network needs every view
+    config.data.train_splits = ("train", "test")
     config.loss.pixel_points = 128  # points per image in the pixel triplet
     config.loss.kl_points = 96  # correspondences per image in the KL term
     config.loss.kl_samples = 128  # Monte-Carlo samples (EPro-PnP's lower setting)

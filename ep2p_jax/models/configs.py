@@ -72,6 +72,12 @@ def synthetic() -> ml_collections.ConfigDict:
     c.image.num_heads = (2, 4, 8)  # head width 24, as Swin-S's 32 scaled with C
     c.image.window = 8  # 4x4, 2x2, 1x1 windows per stage (the paper's 32 at 270 tokens is ~8.4 per side)
     c.point.voxel_size = 0.1  # synthetic maps are sampled ~10 cm apart (4,096 pts per view)
+    # ours, for the from-scratch CPU budget (README "Main job"): where a patch lies in the image and
+    # a point in its submap. Probe on the unseen area (training-style pairs, best patch of the
+    # in-image points): 2.9 % (top-5 13.9 %) at step 250 with both, 1.5-1.7 % (top-5 ~9 %) at
+    # steps 400-600 without; chance 1.6 %.
+    c.image.absolute_position = True
+    c.point.coordinate_scale = 5.0  # metres: half the 10 m visible distance
     c.point.layers = (1, 1, 2, 2, 1, 1, 1, 1)  # FPT depth pattern, roughly halved: CPU budget
     c.point.planes = (16, 32, 96, 160, 96, 96, 64, 32)  # FPT PLANES / 4 (PLANES / 3: 0.65 s vs 0.41 s, batch 4)
     c.point.init_dim = 16  # FPT INIT_DIM / 2
@@ -99,6 +105,7 @@ def tiny() -> ml_collections.ConfigDict:
     c.image.depths = (1, 2, 1)  # stage 2 has a shifted block
     c.image.num_heads = (1, 2, 2)  # head width 8
     c.image.window = 4  # 4x4 windows of 4 tokens at stage 1: exercises shifts and masks
+    c.image.absolute_position = False  # tests run the image encoder at other sizes too
     c.point.layers = (1, 0, 0, 1, 0, 0, 0, 1)  # one block in the encoder, bottleneck and decoder
     c.point.planes = (8, 8, 16, 16, 16, 8, 8, 8)  # narrow
     c.point.init_dim = 8  # narrow

@@ -191,7 +191,8 @@ class SwinEncoder(nn.Module):
     balanced_windows: bool = True  # see the module docstring; False = plain Swin padding
     layer_scale: float = 0.0  # LayerScale (Touvron et al. 2021) init of every block; 0 = plain Swin
     patch_norm: bool = False  # normalise each channel over the image's patches before the head (ours)
-    absolute_position: bool = False  # Swin's `ape`: a learned embedding per 4x4 token added after patch embedding
+    # Swin's `ape`: a learned embedding per 4x4 token after patch embedding (fixes the image size)
+    absolute_position: bool = False
 
     @property
     def stride(self) -> int:
