@@ -121,8 +121,17 @@ def markdown(variants: dict) -> str:
                                           "patch_chance_in_image")]
         extra = " | ".join("-" if value is None else f"{value:.1f}" for value in extra)
         lines.append(f"| {_label(variant)} | {results['patch_accuracy']:.1f} | {extra} | {results['pixel_accuracy']:.1f} |")
+        if run.get("pair_queries"):  # evaluate.pair_accuracies: training-style pairs, no retrieval
+            pair = [run.get(key) for key in ("pair_patch_accuracy", "pair_patch_accuracy_always_not_in_image",
+                                             "pair_patch_accuracy_in_image", "patch_chance_in_image")]
+            lines.append(f"| {_label(variant)}, {run['pair_queries']} queries each with its best-covering submap | "
+                         + " | ".join("-" if value is None else f"{value:.1f}" for value in pair) + " | - |")
     name, patch, pixel = PAPER_ACCURACY
     lines += [f"| {name} | {patch} | - | - | - | {pixel} |", ""]
+    if any(run.get("pair_queries") for _, run in variants.values()):
+        lines += ["Rows \"each with its best-covering submap\": the classifier on held-out pairs as in training "
+                  "(the database submap covering most of the query's view, no retrieval); the other rows count "
+                  "the points of the retrieved submaps, most of them other places.", ""]
     if "main" in variants and variants["main"][0]["global_recall_at_k"].get("1") is not None:
         recall = variants["main"][0]["global_recall_at_k"]
         ks = ("1", "2", "4", "8", "16", "25")

@@ -13,6 +13,7 @@ import argparse
 import os
 import sys
 import time
+import types
 
 import jax
 import ml_collections
@@ -104,6 +105,11 @@ def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndar
 def view_covers(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config) -> np.ndarray:
     """bool[Q, S]: submap s covers query q (>= data.positive_min_coverage of its points inside
     the view with 0 < z < data.visible_distance under the true pose), the recall@k criterion."""
+    return view_coverage(db, poses, Ks, config) >= config.data.positive_min_coverage
+
+
+def view_coverage(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config) -> np.ndarray:
+    """f[Q, S]: share of submap s's points inside query q's view (0 < z < data.visible_distance)."""
     rng = np.random.default_rng(0)
     centre = db.centroid.mean(0)  # one float64 frame near the data keeps float32 exact
     samples = []
@@ -118,7 +124,37 @@ def view_covers(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, co
     coverage = [np.asarray(batching.view_coverage(samples, local[i:i + COVERAGE_CHUNK], Ks[i:i + COVERAGE_CHUNK],
                                                   tuple(config.model.image_hw), config.data.visible_distance))
                 for i in range(0, len(local), COVERAGE_CHUNK)]
-    return np.concatenate(coverage) >= config.data.positive_min_coverage
+    return np.concatenate(coverage)
+
+
+def pair_accuracies(config: ml_collections.ConfigDict, params, db: database_lib.Database, queries,
+                    coverage: np.ndarray, label_fn) -> dict:
+    """The patch classifier on held-out pairs as training sees them: every query with the database
+    submap that covers most of its view (skipped when none covers >= data.positive_min_coverage),
+    labels as in training. Retrieval does not enter (the table-4 numbers are over the retrieved
+    submaps, mostly other places); returns run.json's `pair_*` entries (percentages)."""
+    model = EP2PLoc(config.model)
+    stages = localize_lib.make_stages(model, localize_lib.huber_delta_at_test(config))
+    encode, classify = jax.jit(stages.encode), jax.jit(stages.classify)
+    image_hw = tuple(config.model.image_hw)
+    counts, used = np.zeros(7, np.int64), 0
+    for index, (_, entry) in enumerate(queries):
+        best = int(np.argmax(coverage[index]))
+        if coverage[index, best] < config.data.positive_min_coverage:
+            continue
+        pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
+        patch_desc = encode(params, pixels).patch_desc
+        patch_class, _, best_patch = jax.device_get(
+            classify(params, db.point_desc[best][None].astype(np.float32), patch_desc))
+        out = types.SimpleNamespace(retrieved=np.array([best]), patch_class=patch_class, best_patch=best_patch,
+                                    match_valid=np.zeros(1, bool), match_index=np.zeros(1, np.int32),
+                                    x2d=np.zeros((1, 2), np.float32))
+        counts += _point_accuracies(out, label_fn, db, entry.pose_cw, K, benchmark.load_submap(entry.pointcloud_path),
+                                    config.model.num_points)
+        used += 1
+    return {"pair_queries": used, "pair_patch_accuracy": metrics.ratio(counts[0], counts[1]),
+            "pair_patch_accuracy_always_not_in_image": metrics.ratio(counts[4], counts[1]),
+            "pair_patch_accuracy_in_image": metrics.ratio(counts[5], counts[6])}
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -190,18 +226,20 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     if registration:  # no retrieval happens: the recall@k of the database is not measured here
         recall_at_k = {str(k): None for k in metrics.GLOBAL_RECALL_KS}
     else:
-        covers = view_covers(db, np.stack(poses), np.stack(Ks), config)
+        coverage = view_coverage(db, np.stack(poses), np.stack(Ks), config)
+        covers = coverage >= config.data.positive_min_coverage
         ranking = np.argsort(np.stack(distances), axis=1, kind="stable")
         recall_at_k = metrics.global_recall_at_k(ranking, covers)
         for row, q_rank, q_covers in zip(rows, ranking, covers):
             row["top1_covers"] = bool(q_covers[q_rank[0]])
     results = summarise(rows, test_areas, counts, candidates, recall_at_k)
+    pairs = {} if registration else pair_accuracies(config, params, db, queries, coverage, label_fn)
     out_dir = output_dir(workdir, variant)
     meta = {"variant": variant, "checkpoint_step": step,
             "patch_accuracy_always_not_in_image": metrics.ratio(counts[4], counts[1]),
             "patch_accuracy_in_image": metrics.ratio(counts[5], counts[6]),
             "patch_chance_in_image": 100.0 / int(np.prod(model.patch_grid(image_hw))),
-            "workdir": os.path.abspath(workdir),
+            **pairs, "workdir": os.path.abspath(workdir),
             "eval": config.eval.to_dict(), "database_submaps": db.size, "benchmark_root": os.path.abspath(root)}
     eval_report.write_variant(out_dir, results, rows, meta)
     eval_report.write_plots(out_dir, rows, results, db, queries, config)

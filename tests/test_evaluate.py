@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ep2p_jax import evaluate, metrics
-from ep2p_jax.data import batching
+from ep2p_jax.data import batching, benchmark
 from _eval_helpers import copy_workdir
 from conftest import tiny_config
 
@@ -117,3 +117,22 @@ def test_point_accuracies_hand_checkable_case():
     assert tuple(counts) == (4, 6, 1, 3, 3, 2, 3)
     without_occluder = evaluate._point_accuracies(out, fn, db, np.eye(4), K, np.array([[0.0, 0.0, -5.0]]), 4)
     assert tuple(without_occluder) == (5, 6, 1, 4, 2, 3, 4)  # the hidden point counts as in the image
+
+
+def test_pair_accuracies_use_the_best_covering_submap_of_each_query(evaluated, tiny_benchmark):
+    workdir, config, _ = evaluated
+    run = json.loads((workdir / "eval" / "run.json").read_text())
+    area = config.data.test_areas[0]
+    db = evaluate.database_lib.load_database(evaluate.database_lib.expected_path(str(workdir), config, area))
+    queries = benchmark.read_split(tiny_benchmark, "files", area, "test")
+    image_hw = tuple(config.model.image_hw)
+    Ks = np.stack([benchmark.load_image(q.image_path, image_hw, q.K)[1] for q in queries])
+    coverage = evaluate.view_coverage(db, np.stack([q.pose_cw for q in queries]), Ks, config)
+    assert run["pair_queries"] == int((coverage.max(1) >= config.data.positive_min_coverage).sum()) > 0
+    for key in ("pair_patch_accuracy", "pair_patch_accuracy_always_not_in_image", "pair_patch_accuracy_in_image"):
+        assert 0 <= run[key] <= 100, key
+    # the pairs are the training-style case: far more of their points are in the image than of
+    # the retrieved submaps' (whose baseline counts other places too)
+    assert run["pair_patch_accuracy_always_not_in_image"] < run["patch_accuracy_always_not_in_image"]
+    text = (workdir / "eval" / "results.md").read_text()
+    assert f"{run['pair_queries']} queries each with its best-covering submap | {run['pair_patch_accuracy']:.1f} |" in text

@@ -130,14 +130,15 @@ def test_l2_normalize_rows_and_bounded_gradient_at_zero_rows():
         np.testing.assert_allclose(grad[row], expected, rtol=1e-4, atol=1e-5)
 
 
-def test_coordinate_features_are_an_extra_input_of_the_position_mlp(encoder, inputs, reference):
+def test_coordinate_features_are_an_extra_input_of_the_position_mlp(inputs):
     """coordinate_scale > 0: the position MLP also reads points / scale (its first kernel gets 3
     rows more); zero rows give the plain encoder, non-zero ones make descriptors position-aware."""
-    config, _ = encoder
     points, valid, _ = inputs
-    plain = ep2p.build_point_encoder(config)
+    config = configs.tiny()
+    assert config.point.coordinate_scale > 0  # the tiny config exercises it in every model test
+    plain = ep2p.build_point_encoder(config).clone(coordinate_scale=0.0)
     example = (jax.ShapeDtypeStruct((NUM_POINTS, 3), jnp.float32), jax.ShapeDtypeStruct((NUM_POINTS,), bool))
-    params = testing.random_params(plain, *example, seed=0)  # the weights of the `encoder` fixture
+    params = testing.random_params(plain, *example, seed=0)
     module = plain.clone(coordinate_scale=2.0)
     extra = testing.random_params(module, *example, seed=5)["params"]["Dense_0"]["kernel"][3:]
     assert extra.shape == (3, config.point.enc_dim)
@@ -146,9 +147,8 @@ def test_coordinate_features_are_an_extra_input_of_the_position_mlp(encoder, inp
     def with_rows(rows):
         return {"params": {**params["params"], "Dense_0": {**first, "kernel": jnp.concatenate([first["kernel"], rows])}}}
 
-    apply = jax.jit(jax.vmap(module.apply, in_axes=(None, 0, 0)))
-    both = np.stack([points, points]), np.stack([valid, valid])
-    zero = np.asarray(apply(with_rows(jnp.zeros_like(extra)), *both)[0][0])
-    np.testing.assert_allclose(zero, reference[0][0], atol=1e-5)
-    aware = np.asarray(apply(with_rows(extra), *both)[0][0])
+    apply = jax.jit(module.apply)
+    zero = np.asarray(apply(with_rows(jnp.zeros_like(extra)), points, valid)[0])
+    np.testing.assert_allclose(zero, np.asarray(jax.jit(plain.apply)(params, points, valid)[0]), atol=1e-5)
+    aware = np.asarray(apply(with_rows(extra), points, valid)[0])
     assert np.abs(aware - zero)[valid].max() > 1e-3
