@@ -316,8 +316,19 @@ def read_metrics(workdir: str) -> list[dict]:
         return [json.loads(line) for line in handle if line.strip()]
 
 
+def _running_median(values: np.ndarray, window: int) -> np.ndarray:
+    """Median of the last `window` values at each position (NaN-aware)."""
+    def median(chunk):
+        chunk = chunk[~np.isnan(chunk)]
+        return float(np.median(chunk)) if chunk.size else np.nan
+
+    return np.array([median(values[max(0, i - window + 1):i + 1]) for i in range(len(values))])
+
+
 def plot_loss_curves(workdir: str) -> str | None:
-    """DIR/loss_curves.png: total loss and each term, and patch accuracy, against the step."""
+    """DIR/loss_curves.png: the total loss and each term on its own axes (logged values and their
+    running median: batches of a few items swing a lot), and the patch classification on the
+    training batches, against the step."""
     records = read_metrics(workdir)
     if not records:
         return None
@@ -326,20 +337,29 @@ def plot_loss_curves(workdir: str) -> str | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = [r["step"] for r in records]
-    figure, (ax_loss, ax_acc) = plt.subplots(1, 2, figsize=(11, 4))
-    for name in ("loss", "global", "patch", "pixel", "kl"):
-        ax_loss.plot(steps, [r[name] for r in records], label=name)
-    ax_loss.set_xlabel("step")
-    ax_loss.set_ylabel("loss")
-    ax_loss.legend()
-    ax_loss.set_title("training losses")
-    ax_acc.plot(steps, [r["patch_accuracy"] for r in records], label="patch accuracy")
-    ax_acc.plot(steps, [r["patch_accuracy_baseline"] for r in records], "--", label='always "not in image"')
-    ax_acc.set_xlabel("step")
-    ax_acc.set_ylim(0, 1)
-    ax_acc.legend()
-    ax_acc.set_title("patch classification (training batches)")
+    steps = np.array([r["step"] for r in records])
+    window = max(1, len(records) // 10)
+
+    def series(name):
+        return np.array([r.get(name, np.nan) for r in records], np.float64)
+
+    figure, axes = plt.subplots(2, 3, figsize=(13, 6.5))
+    for ax, name in zip(axes.flat, ("loss", "global", "patch", "pixel", "kl")):
+        values = series(name)
+        ax.plot(steps, values, color="C0", alpha=0.3, linewidth=0.8, label="logged")
+        ax.plot(steps, _running_median(values, window), color="C0", label=f"median of {window}")
+        ax.set_title({"loss": "total loss", "kl": "kl (raw; normalised in the loss)"}.get(name, name))
+        ax.set_xlabel("step")
+        ax.legend(fontsize=8)
+    ax = axes.flat[5]
+    for name, label, style in (("patch_accuracy", "patch accuracy", "-"),
+                               ("patch_accuracy_baseline", 'always "not in image"', "--"),
+                               ("patch_accuracy_in_image", "best patch of in-image points", "-")):
+        ax.plot(steps, _running_median(series(name), window), style, label=label)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("step")
+    ax.set_title(f"patch classification, training batches (median of {window})", fontsize=10)
+    ax.legend(fontsize=8)
     figure.tight_layout()
     path = os.path.join(workdir, "loss_curves.png")
     tmp = path + ".tmp.png"

@@ -6,13 +6,12 @@ Generates the `default` synthetic benchmark in data/synthetic_default when it is
 (5 areas: 4 for training, 1 unseen for testing; 128x128 images, 4,096-point submaps; a few
 minutes on a 2-core CPU), trains, then builds the database of the unseen area, localizes its
 queries and prints the results table (runs/synthetic/eval/results.md; `eval.after_training`).
-Expected on a 2-core CPU (measured, README "Main job"): about 20 minutes end to end with the
-data present (600 steps of batch 4 in ~15-18 min, 1.3-1.7 s per step, then 70 held-out queries
-at ~87 ms), plus 3-6 minutes of generation the first time, ~6 GB of memory. Expected result
-today: only partly trained — the global triplet falls (0.38 -> ~0.20) and held-out global
-recall@1 / @25 reach 11-13 / 79-90 %, the pixel triplet falls (0.40 -> ~0.26), but the patch
+Expected on a 2-core CPU (measured, README "Main job"): 16-20 minutes end to end with the
+data present (600 steps of batch 4 in ~14-18 min, 1.2-1.7 s per step, then 70 held-out queries
+at ~85 ms), plus 3-6 minutes of generation the first time, ~6 GB of memory. Expected result
+today: only partly trained — held-out global recall@1 / @25 about 24 / 91 %, but the patch
 classifier stays at the always-"not in image" baseline (the best patch of in-image points is
-right 1.7-2.3 % of the time against 1.6 % chance), so recall is 0 (issue #6 is open on this).
+right 3.5-5 % of the time against 1.6 % chance), so recall is 0 (issue #6 is open on this).
 The paper's ablations on the same run:
 
     python -m ep2p_jax.evaluate experiments/synthetic.py --workdir runs/synthetic --ablations

@@ -150,3 +150,9 @@ def test_restoring_a_checkpoint_of_another_structure_names_the_problem(tmp_path)
     state, step = train.restore_latest(train.checkpoint_manager(str(tmp_path), config),
                                        {"step": jnp.int32(0), "params": {"w": jnp.zeros(2)}})
     assert step == 3 and np.all(np.asarray(state["params"]["w"]) == 1)
+
+
+def test_running_median_of_the_loss_plot():
+    values = np.array([1.0, 5.0, 2.0, 8.0, np.nan])
+    np.testing.assert_allclose(train._running_median(values, 2), [1.0, 3.0, 3.5, 5.0, 8.0])
+    np.testing.assert_allclose(train._running_median(values, 1), values)  # an all-NaN window is NaN

@@ -73,9 +73,9 @@ def synthetic() -> ml_collections.ConfigDict:
     c.image.window = 8  # 4x4, 2x2, 1x1 windows per stage (the paper's 32 at 270 tokens is ~8.4 per side)
     c.point.voxel_size = 0.1  # synthetic maps are sampled ~10 cm apart (4,096 pts per view)
     # ours, for the from-scratch CPU budget (README "Main job"): where a patch lies in the image and
-    # a point in its submap. Probe on the unseen area (training-style pairs, best patch of the
-    # in-image points): 2.9 % (top-5 13.9 %) at step 250 with both, 1.5-1.7 % (top-5 ~9 %) at
-    # steps 400-600 without; chance 1.6 %.
+    # a point in its submap. Main job, unseen area, training-style pairs, best patch of in-image
+    # points at step 600: 5.1 % (top-5 21.6 %) with both (and all training-area images), 2.2 %
+    # (11.6 %) without; chance 1.6 % (7.8 %).
     c.image.absolute_position = True
     c.point.coordinate_scale = 5.0  # metres: half the 10 m visible distance
     c.point.layers = (1, 1, 2, 2, 1, 1, 1, 1)  # FPT depth pattern, roughly halved: CPU budget
