@@ -11,7 +11,8 @@ data present (600 steps of batch 4 in ~14-18 min, 1.2-1.7 s per step, then 70 he
 at ~85 ms), plus 3-6 minutes of generation the first time, ~6 GB of memory. Expected result
 today: only partly trained — held-out global recall@1 / @25 about 24 / 91 %, but the patch
 classifier stays at the always-"not in image" baseline (the best patch of in-image points is
-right 3.5-5 % of the time against 1.6 % chance), so recall is 0 (issue #6 is open on this).
+right 3.5-5 % of the time against 1.6 % chance), so recall is 0 (issue #6 is blocked on this:
+README "Status").
 The paper's ablations on the same run:
 
     python -m ep2p_jax.evaluate experiments/synthetic.py --workdir runs/synthetic --ablations
