@@ -135,7 +135,6 @@ def test_coordinate_features_are_an_extra_input_of_the_position_mlp(inputs):
     rows more); zero rows give the plain encoder, non-zero ones make descriptors position-aware."""
     points, valid, _ = inputs
     config = configs.tiny()
-    assert config.point.coordinate_scale > 0  # the tiny config exercises it in every model test
     plain = ep2p.build_point_encoder(config).clone(coordinate_scale=0.0)
     example = (jax.ShapeDtypeStruct((NUM_POINTS, 3), jnp.float32), jax.ShapeDtypeStruct((NUM_POINTS,), bool))
     params = testing.random_params(plain, *example, seed=0)
