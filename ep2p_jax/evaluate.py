@@ -127,15 +127,26 @@ def view_coverage(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, 
     return np.concatenate(coverage)
 
 
+_PAIR_FUNCTIONS: dict = {}
+
+
+def _pair_functions(config: ml_collections.ConfigDict):
+    """Jitted (encode, classify) stages of a model config, built once per process (the ablations
+    evaluate the same model several times)."""
+    key = config_lib.to_json(config.model)
+    if key not in _PAIR_FUNCTIONS:
+        stages = localize_lib.make_stages(EP2PLoc(config.model), localize_lib.huber_delta_at_test(config))
+        _PAIR_FUNCTIONS[key] = (jax.jit(stages.encode), jax.jit(stages.classify))
+    return _PAIR_FUNCTIONS[key]
+
+
 def pair_accuracies(config: ml_collections.ConfigDict, params, db: database_lib.Database, queries,
                     coverage: np.ndarray, label_fn) -> dict:
     """The patch classifier on held-out pairs as training sees them: every query with the database
     submap that covers most of its view (skipped when none covers >= data.positive_min_coverage),
     labels as in training. Retrieval does not enter (the table-4 numbers are over the retrieved
     submaps, mostly other places); returns run.json's `pair_*` entries (percentages)."""
-    model = EP2PLoc(config.model)
-    stages = localize_lib.make_stages(model, localize_lib.huber_delta_at_test(config))
-    encode, classify = jax.jit(stages.encode), jax.jit(stages.classify)
+    encode, classify = _pair_functions(config)
     image_hw = tuple(config.model.image_hw)
     counts, used = np.zeros(7, np.int64), 0
     for index, (_, entry) in enumerate(queries):

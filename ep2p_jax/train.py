@@ -404,7 +404,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     data = batching.build_training_set(
         config.data.root, config.data.split_dir, train_areas, tuple(config.model.image_hw),
         config.model.num_points, config.data.visible_distance, config.data.positive_min_coverage, config.seed,
-        splits=tuple(config.data.get("train_splits", ("train",))))
+        splits=tuple(config.data.train_splits))
 
     # -- model, optimizer, state (restored when the workdir has a checkpoint)
     root_rng = jax.random.PRNGKey(config.seed)
