@@ -167,7 +167,8 @@ class BlockIndex:
     """Map points sorted into cubic blocks, for fast frustum queries on very large maps.
 
     points: f64[N, 3] sorted by block; starts/ends: i64[B] slice of each occupied block;
-    box_min/box_max: f64[B, 3] tight bounds of each block's points.
+    box_min/box_max: f64[B, 3] tight bounds of each block's points; order: i64[N] index of each
+    sorted point in the array given to `build` (to carry per-point attributes such as colour).
     """
 
     points: np.ndarray
@@ -175,6 +176,7 @@ class BlockIndex:
     ends: np.ndarray
     box_min: np.ndarray
     box_max: np.ndarray
+    order: np.ndarray | None = None
 
     @classmethod
     def build(cls, points_world: np.ndarray, block_size_m: float) -> "BlockIndex":
@@ -190,7 +192,7 @@ class BlockIndex:
         ends = np.concatenate([starts[1:], [len(keys)]])
         return cls(points_sorted, starts, ends,
                    np.minimum.reduceat(points_sorted, starts, axis=0),
-                   np.maximum.reduceat(points_sorted, starts, axis=0))
+                   np.maximum.reduceat(points_sorted, starts, axis=0), order)
 
     def candidate_blocks(self, pose_cw, K, image_hw, max_depth) -> np.ndarray:
         """Blocks whose box is not entirely outside one frustum plane (conservative)."""
@@ -214,11 +216,11 @@ class BlockIndex:
         return np.flatnonzero(~outside)
 
     def frustum_points(self, pose_cw: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
-                       max_depth: float) -> np.ndarray:
+                       max_depth: float, return_index: bool = False):
         """Map points with 0 < z < max_depth projecting inside the image (no occlusion test).
 
         pose_cw: f[4, 4] world->camera; K: f[3, 3]; image_hw: (H, W) -> f64[n, 3] world points
-        in block order.
+        in block order; with return_index also i64[n], their rows in the array given to `build`.
         """
         pose_cw = np.asarray(pose_cw, dtype=np.float64)
         K = np.asarray(K, dtype=np.float64)
@@ -226,14 +228,17 @@ class BlockIndex:
             raise ValueError(f"pose_cw must be [4, 4] and K [3, 3], got {pose_cw.shape}, {K.shape}")
         blocks = self.candidate_blocks(pose_cw, K, image_hw, max_depth)
         if len(blocks) == 0:
-            return np.zeros((0, 3))
+            return (np.zeros((0, 3)), np.zeros((0,), np.int64)) if return_index else np.zeros((0, 3))
         # Concatenated ranges starts[b]:ends[b] without a Python loop over blocks.
         lengths = self.ends[blocks] - self.starts[blocks]
         offsets = np.repeat(self.starts[blocks] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
         index = np.arange(int(lengths.sum())) + offsets
         candidates = self.points[index]
         uv, z = project_np(candidates, pose_cw, K)
-        return candidates[frustum_mask(uv, z, image_hw, max_depth)]
+        inside = frustum_mask(uv, z, image_hw, max_depth)
+        if not return_index:
+            return candidates[inside]
+        return candidates[inside], self.order[index[inside]]
 
 
 # ----------------------------------------------------------------------------- voxel grid
@@ -297,21 +302,26 @@ def count_voxels(points: np.ndarray, leaf: float) -> int:
     return VoxelKeys(points).count(leaf)
 
 
-def voxel_grid_filter(points: np.ndarray, leaf: float) -> np.ndarray:
+def voxel_grid_filter(points: np.ndarray, leaf: float, attributes: np.ndarray | None = None):
     """PCL VoxelGrid: the centroid of each occupied voxel, in ascending voxel-key order.
 
     points: f[N, 3] -> f64[V, 3]. The input unchanged when the grid is too fine for PCL.
+    attributes: optional f[N, C] per point (e.g. colour), averaged over each voxel like the
+    coordinates; then returns (centroids f64[V, 3], attributes f64[V, C]).
     """
     points = np.asarray(points, dtype=np.float64)
     keys = linear_voxel_keys(points, leaf)
+    values = points if attributes is None else np.concatenate([points, np.asarray(attributes, np.float64)], 1)
     if keys is None:
-        return points.copy()
-    order = np.argsort(keys, kind="stable")
-    keys = keys[order]
-    starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
-    sums = np.add.reduceat(points[order], starts, axis=0)
-    counts = np.diff(np.concatenate([starts, [len(keys)]]))
-    return sums / counts[:, None]
+        means = values.copy()
+    else:
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+        sums = np.add.reduceat(values[order], starts, axis=0)
+        counts = np.diff(np.concatenate([starts, [len(keys)]]))
+        means = sums / counts[:, None]
+    return means if attributes is None else (means[:, :3], means[:, 3:])
 
 
 def find_leaf_size(points: np.ndarray, num_points: int) -> float:
@@ -344,27 +354,39 @@ def find_leaf_size(points: np.ndarray, num_points: int) -> float:
     return leaf
 
 
-def downsample_to_count(points: np.ndarray, num_points: int) -> np.ndarray:
+def downsample_to_count(points: np.ndarray, num_points: int, attributes: np.ndarray | None = None):
     """Official downsampling to exactly num_points: f[N, 3] -> f64[min(N, num_points), 3].
 
     N <= num_points: unchanged. Otherwise voxel-grid filter at the searched leaf size; if still
     above num_points keep the num_points lowest-z centroids (stable order among equal z).
+    attributes: optional f[N, C] carried along (voxel means, the same selection); then returns
+    (points, attributes f64[.., C]). The points do not depend on them.
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be [N, 3], got {points.shape}")
     if num_points < 1:
         raise ValueError(f"num_points must be >= 1, got {num_points}")
+    if attributes is not None:
+        attributes = np.asarray(attributes, dtype=np.float64)
+        if attributes.ndim != 2 or len(attributes) != len(points):
+            raise ValueError(f"attributes must be [{len(points)}, C], got {attributes.shape}")
     if len(points) <= num_points:
-        return points.copy()
-    filtered = voxel_grid_filter(points, find_leaf_size(points, num_points))
+        return points.copy() if attributes is None else (points.copy(), attributes.copy())
+    leaf = find_leaf_size(points, num_points)
+    if attributes is None:
+        filtered = voxel_grid_filter(points, leaf)
+    else:
+        filtered, attributes = voxel_grid_filter(points, leaf, attributes)
     if len(filtered) > num_points:
-        filtered = filtered[np.argsort(filtered[:, 2], kind="stable")[:num_points]]
-    return filtered
+        lowest = np.argsort(filtered[:, 2], kind="stable")[:num_points]
+        filtered = filtered[lowest]
+        attributes = None if attributes is None else attributes[lowest]
+    return filtered if attributes is None else (filtered, attributes)
 
 
 def pad_with_duplicates(points: np.ndarray, num_points: int, rng: np.random.Generator):
-    """Append random duplicates (with replacement) up to num_points: f[N>0, 3] -> f[M, 3]."""
+    """Append random duplicates (with replacement) up to num_points: f[N>0, C] -> f[M, C] (rows)."""
     if len(points) == 0:
         raise ValueError("cannot pad an empty submap")
     if len(points) >= num_points:
@@ -373,10 +395,21 @@ def pad_with_duplicates(points: np.ndarray, num_points: int, rng: np.random.Gene
     return np.concatenate([points, points[extra]], axis=0)
 
 
-def make_submap(frustum_points: np.ndarray, num_points: int, rng: np.random.Generator):
-    """Submap of exactly num_points: pad when short, else voxel-grid downsample. -> f64[M, 3]."""
-    padded = pad_with_duplicates(np.asarray(frustum_points, np.float64), num_points, rng)
-    return downsample_to_count(padded, num_points)
+def make_submap(frustum_points: np.ndarray, num_points: int, rng: np.random.Generator,
+                attributes: np.ndarray | None = None):
+    """Submap of exactly num_points: pad when short, else voxel-grid downsample. -> f64[M, 3].
+
+    attributes: optional f[n, C] per frustum point (colour), padded and averaged alongside;
+    then returns (points f64[M, 3], attributes f64[M, C]); the points are the same either way.
+    """
+    points = np.asarray(frustum_points, np.float64)
+    if attributes is None:
+        return downsample_to_count(pad_with_duplicates(points, num_points, rng), num_points)
+    attributes = np.asarray(attributes, np.float64)
+    if attributes.ndim != 2 or len(attributes) != len(points):
+        raise ValueError(f"attributes must be [{len(points)}, C], got {attributes.shape}")
+    padded = pad_with_duplicates(np.concatenate([points, attributes], 1), num_points, rng)
+    return downsample_to_count(padded[:, :3], num_points, padded[:, 3:])
 
 
 # ----------------------------------------------------------------------------- split files

@@ -29,13 +29,17 @@ import numpy as np
 
 from data_prep import common, synthetic_ipr, synthetic_render, synthetic_scan, synthetic_scene, synthetic_views
 from data_prep.atomic_io import TEMP_MARKER, atomic_save_npy, atomic_write_json, atomic_write_png
+from ep2p_jax.data import benchmark as benchmark_format
 
 SPLIT_DIR = "files"
 # Views whose IPR-kept submap points disagree with the rendered depth more often than this are
 # dropped (see _ipr_precision); the benchmark checks promise >= 90% agreement per view.
 MIN_IPR_PRECISION = 0.92
 SCREEN_SUBSAMPLE = 4  # map fraction (1 / this) used to screen candidate views cheaply
-FORMAT_VERSION = 1
+# 2: point colours beside the coordinates (<area>/pointcloud_rgb/, <area>/map_rgb.npy); the
+# geometry, images and splits are those of version 1 for the same seed.
+FORMAT_VERSION = 2
+MAP_COLOUR_FILE = "map_rgb.npy"
 
 
 @dataclass(frozen=True)
@@ -169,15 +173,17 @@ def generate_area(preset_name: str, seed: int, area_index: int, out_dir: str, pr
         scene = synthetic_scene.build_indoor_area(rng, int(rng.integers(preset.rooms[0], preset.rooms[1] + 1)))
     intersector = synthetic_render.make_intersector(scene)
     if preset.outdoor:
-        map_points = synthetic_scan.street_map(scene, intersector, rng, *preset.lidar)
+        map_points, map_triangles = synthetic_scan.street_map(scene, intersector, rng, *preset.lidar)
     else:
-        map_points = synthetic_scan.indoor_map(scene, intersector, rng, preset.map_rays_per_m2)
+        map_points, map_triangles = synthetic_scan.indoor_map(scene, intersector, rng, preset.map_rays_per_m2)
+    normals = synthetic_render.face_normals(scene)
+    map_colours = synthetic_render.surface_colours(scene, normals, map_points, map_triangles)
     # float32 on disk like a scan export; submaps are cut from exactly those values.
     map_points = map_points.astype(np.float32)
     atomic_save_npy(area_dir / "map.npy", map_points)
+    atomic_save_npy(area_dir / MAP_COLOUR_FILE, map_colours)
     index = common.BlockIndex.build(map_points.astype(np.float64), preset.block_size_m)
     screen_index = common.BlockIndex.build(map_points[::SCREEN_SUBSAMPLE].astype(np.float64), preset.block_size_m)
-    normals = synthetic_render.face_normals(scene)
     K = intrinsics(preset)
     submaps = {}
 
@@ -196,21 +202,23 @@ def generate_area(preset_name: str, seed: int, area_index: int, out_dir: str, pr
         subset = coarse[screen_rng.choice(len(coarse), min(len(coarse), preset.num_points), replace=False)]
         if _ipr_precision(intersector, K, view.pose_cw, preset.image_hw, subset) < MIN_IPR_PRECISION - 0.05:
             return False
-        frustum = index.frustum_points(view.pose_cw, K, preset.image_hw, preset.visible_distance_m)
+        frustum, rows = index.frustum_points(view.pose_cw, K, preset.image_hw, preset.visible_distance_m,
+                                             return_index=True)
         if len(frustum) < preset.num_points // 2:
             return False
-        submap = common.make_submap(frustum, preset.num_points,
-                                    np.random.default_rng(np.random.SeedSequence([seed, area_index, 1] + name_key)))
+        submap, colours = common.make_submap(
+            frustum, preset.num_points, np.random.default_rng(np.random.SeedSequence([seed, area_index, 1] + name_key)),
+            attributes=map_colours[rows])
         if _ipr_precision(intersector, K, view.pose_cw, preset.image_hw, submap) < MIN_IPR_PRECISION:
             return False
-        submaps[view.name] = submap
+        submaps[view.name] = submap, np.clip(np.rint(colours), 0, 255).astype(np.uint8)
         return True
 
     train, test = _select_views(preset, scene, rng, usable)
 
     entries = {"train": [], "test": []}
     for which, view in [("train", v) for v in train] + [("test", v) for v in test]:
-        submap = submaps[view.name]
+        submap, colours = submaps[view.name]
         name_key = [int(b) for b in view.name.encode()]
         view_rng = np.random.default_rng(np.random.SeedSequence([seed, area_index, 2] + name_key))
         image, depth = synthetic_render.render(scene, intersector, normals, view.pose_cw, K, preset.image_hw, view_rng)
@@ -219,6 +227,7 @@ def generate_area(preset_name: str, seed: int, area_index: int, out_dir: str, pr
         atomic_write_png(Path(out_dir) / image_rel, image)
         atomic_write_png(area_dir / "depth" / f"{view.name}.png", synthetic_render.depth_to_png(depth))
         atomic_save_npy(Path(out_dir) / cloud_rel, submap)
+        atomic_save_npy(Path(out_dir) / benchmark_format.colour_path(cloud_rel), colours)
         entries[which].append(common.SplitEntry(image_rel, cloud_rel, view.pose_cw, K))
         if progress is not None:
             progress.put(1)
@@ -365,6 +374,8 @@ def _metadata(preset_name, seed, summaries) -> dict:
         "visible_distance_m": preset.visible_distance_m,
         "depth": {"dir": "depth", "scale": 512.0, "missing": 65535, "value": "camera z"},
         "map_file": "map.npy",
+        "map_colour_file": MAP_COLOUR_FILE,  # u8[N, 3], row i = colour of map point i
+        "point_colours": True,  # every submap has <area>/pointcloud_rgb/<name>.npy (u8[M, 3])
         "counts": {"images": train_views + test_views, "train_views": train_views, "test_views": test_views},
         "preset_parameters": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(preset).items()},
     }

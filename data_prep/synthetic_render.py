@@ -159,6 +159,25 @@ def albedo(material: scene_lib.Material, points: np.ndarray, normals: np.ndarray
     return np.clip(colour, 0.0, 1.0)
 
 
+def _albedo_of_faces(scene: scene_lib.Scene, points: np.ndarray, normals: np.ndarray,
+                     material_ids: np.ndarray) -> np.ndarray:
+    """`albedo` of each point's own material: f[N, 3] in [0, 1]."""
+    surface = np.zeros((len(points), 3))
+    for material_id in np.unique(material_ids):
+        select = material_ids == material_id
+        surface[select] = albedo(scene.materials[material_id], points[select], normals[select])
+    return surface
+
+
+def surface_colours(scene: scene_lib.Scene, face_normals: np.ndarray, points: np.ndarray,
+                    triangles: np.ndarray) -> np.ndarray:
+    """Map point colours u8[N, 3]: the material colour (albedo, no lighting) of the triangle
+    i64[N] each point f[N, 3] lies on, at that point (what a coloured scan stores; the images
+    show it lit and gamma-encoded). Emissive surfaces store their colour."""
+    albedo_rgb = _albedo_of_faces(scene, points, face_normals[triangles], scene.face_material[triangles])
+    return np.clip(np.rint(albedo_rgb * 255.0), 0, 255).astype(np.uint8)
+
+
 # ----------------------------------------------------------------------------- shading
 
 def shade(scene: scene_lib.Scene, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -192,10 +211,7 @@ def render(scene: scene_lib.Scene, intersector, face_normals: np.ndarray, pose_c
         # Two-sided surfaces: face the viewer.
         normals = np.where(np.sum(normals * directions[hit], axis=1, keepdims=True) > 0, -normals, normals)
         material_ids = scene.face_material[hit_triangles]
-        surface = np.zeros((len(hit_points), 3))
-        for material_id in np.unique(material_ids):
-            select = material_ids == material_id
-            surface[select] = albedo(scene.materials[material_id], hit_points[select], normals[select])
+        surface = _albedo_of_faces(scene, hit_points, normals, material_ids)
         irradiance = shade(scene, hit_points, normals)
         emissive = np.array([scene.materials[m].kind == scene_lib.EMISSIVE for m in material_ids])
         irradiance = np.where(emissive, 1.6, irradiance)

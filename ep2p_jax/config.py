@@ -161,6 +161,15 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.loss.kl_samples = 128  # Monte-Carlo pose samples (EPro-PnP uses 128-512)
     config.loss.match_temperature = 0.1  # soft matching inside the patch (cosine / T; ours)
     config.loss.huber_delta = 0.0  # 0 = least squares in the KL PnP cost
+    # Curriculum (ours; BPnPNet and I2D-Loc switch their pose loss on once the matching has learned):
+    # the pixel triplet and the KL term are computed from these steps on (0 = from the start, the
+    # paper). Before, they cost nothing (a lax.cond skips them) and the KL normaliser stays put.
+    # "joint" = the paper's (P + 1)-way cross-entropy; "factorised" = class-balanced visibility BCE
+    # (x visibility_weight) + patch CE over the in-image points (losses.patch_loss; ours)
+    config.loss.patch_loss = "joint"
+    config.loss.visibility_weight = 1.0
+    config.loss.pixel_start_step = 0
+    config.loss.kl_start_step = 0
 
     config.train = ml_collections.ConfigDict()
     config.train.num_steps = 1000

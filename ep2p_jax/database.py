@@ -158,19 +158,33 @@ def encoder(model_config: ml_collections.ConfigDict, budget: int, use_ipr: bool)
 def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
     image_hw = tuple(model.config.image_hw)
 
-    def encode(params, points, valid, pose, K):
+    def encode(params, points, valid, pose, K, colours):
         if use_ipr:
-            centred, kept, mean, num_kept = batching.visible_submap(
+            centred, kept, mean, num_kept, index = batching.visible_submap(
                 points, valid, pose, K, image_hw=image_hw, budget=budget, kernel_size=IPR_KERNEL_SIZE)
         else:  # ablation: every valid point (the paper's "w/o IPR", 65.5K points)
-            compact, kept, _ = ep2p.compact_points(points, valid, budget)
+            compact, kept, index = ep2p.compact_points(points, valid, budget)
             centred, mean = ep2p.centre_points(compact, kept)
             num_kept = jnp.sum(valid).astype(jnp.int32)
-        encoding = model.apply(params, centred, kept, method=EP2PLoc.encode_points)
+        colours = jnp.where(kept[:, None], colours[index], 0.0)
+        encoding = model.apply(params, centred, kept, colours, method=EP2PLoc.encode_points)
         return (centred, encoding.point_valid, encoding.point_desc.astype(jnp.float16), encoding.global_desc,
                 mean, num_kept)
 
     return jax.jit(encode)
+
+
+def _colours_for(config: ml_collections.ConfigDict, pointcloud_path: str, count: int):
+    """The submap's colours when the model reads them (None otherwise); a model trained with colours
+    fails on a benchmark without them instead of silently seeing black points."""
+    if not config.model.point.get("colour_features", False):
+        return None
+    colours = benchmark.load_submap_colours(pointcloud_path, count)
+    if colours is None:
+        raise benchmark.BenchmarkFormatError(
+            f"the model reads point colours (model.point.colour_features) but {pointcloud_path} has none "
+            f"({benchmark.colour_path(pointcloud_path)} is missing): regenerate or re-prepare the benchmark")
+    return colours
 
 
 def build_database(config: ml_collections.ConfigDict, params, area: str, *, checkpoint_step: int,
@@ -188,9 +202,11 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         raw = benchmark.load_submap(entry.pointcloud_path)
         _, K = benchmark.load_image(entry.image_path, image_hw, entry.K)  # K scaled like the network input
         points, valid, centre = batching.fit_submap(raw, config.model.num_points, index)
+        colours = batching.fit_colours(_colours_for(config, entry.pointcloud_path, len(raw)), len(raw),
+                                       config.model.num_points, index)
         pose = np.array(entry.pose_cw, np.float64)
         pose[:3, 3] += pose[:3, :3] @ centre  # the same camera in the host-centred frame
-        out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32)))
+        out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32), colours))
         centred, kept, point_desc, global_desc, mean, num_kept = out
         fields["points"].append(np.where(kept[:, None], centred, 0.0).astype(np.float32))
         fields["valid"].append(kept)

@@ -13,7 +13,6 @@ import argparse
 import os
 import sys
 import time
-import types
 
 import jax
 import ml_collections
@@ -128,16 +127,40 @@ def view_coverage(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, 
 
 
 _PAIR_FUNCTIONS: dict = {}
+TOP_K_PATCHES = 5  # the probe's top-5 patch accuracy (and its chance 5 / P)
 
 
 def _pair_functions(config: ml_collections.ConfigDict):
-    """Jitted (encode, classify) stages of a model config, built once per process (the ablations
-    evaluate the same model several times)."""
+    """Jitted (encode, logits) of a model config, built once per process (the ablations evaluate the
+    same model several times): encode(params, pixels) -> ImageEncoding; logits(params, point_desc
+    f32[B, D], ImageEncoding) -> f32[B, P + 1]."""
     key = config_lib.to_json(config.model)
     if key not in _PAIR_FUNCTIONS:
-        stages = localize_lib.make_stages(EP2PLoc(config.model), localize_lib.huber_delta_at_test(config))
-        _PAIR_FUNCTIONS[key] = (jax.jit(stages.encode), jax.jit(stages.classify))
+        model = EP2PLoc(config.model)
+        stages = localize_lib.make_stages(model, localize_lib.huber_delta_at_test(config))
+        logits = lambda params, points, image: model.apply(params, points, image.patch_desc,  # noqa: E731
+                                                           image.global_desc, method=EP2PLoc.classify_patches)
+        _PAIR_FUNCTIONS[key] = (jax.jit(stages.encode), jax.jit(logits))
     return _PAIR_FUNCTIONS[key]
+
+
+def pair_statistics(logits: np.ndarray, label: np.ndarray, valid: np.ndarray, top_k: int = TOP_K_PATCHES) -> dict:
+    """Counts of one pair's classification: logits f[B, P + 1], label i32[B] (0 = not in image), valid bool[B].
+
+    Returns {counted, correct, always_out (the always-"not in image" answer's correct count),
+    in_image, top1, topk (in-image points whose true patch is the best / among the top_k best
+    patches, class 0 left out), auc (visibility AUC of p(in image) = 1 - softmax[0], in-image
+    points against the others; NaN without both kinds)}."""
+    logits, label, valid = np.asarray(logits, np.float64)[valid], np.asarray(label)[valid], np.asarray(valid)[valid]
+    in_image = label > 0
+    shifted = logits - logits.max(axis=1, keepdims=True)
+    p_out = np.exp(shifted[:, 0]) / np.exp(shifted).sum(axis=1)
+    patch_rank = np.argsort(-logits[:, 1:], axis=1, kind="stable")[:, :top_k] + 1
+    hits = patch_rank == label[:, None]
+    return {"counted": int(valid.size), "correct": int(np.sum(np.argmax(logits, axis=1) == label)),
+            "always_out": int(np.sum(~in_image)), "in_image": int(in_image.sum()),
+            "top1": int(np.sum(hits[:, 0] & in_image)), "topk": int(np.sum(hits.any(axis=1) & in_image)),
+            "auc": metrics.roc_auc(-p_out, in_image)}
 
 
 def pair_accuracies(config: ml_collections.ConfigDict, params, db: database_lib.Database, queries,
@@ -145,27 +168,36 @@ def pair_accuracies(config: ml_collections.ConfigDict, params, db: database_lib.
     """The patch classifier on held-out pairs as training sees them: every query with the database
     submap that covers most of its view (skipped when none covers >= data.positive_min_coverage),
     labels as in training. Retrieval does not enter (the table-4 numbers are over the retrieved
-    submaps, mostly other places); returns run.json's `pair_*` entries (percentages)."""
-    encode, classify = _pair_functions(config)
+    submaps, mostly other places); returns run.json's `pair_*` entries (percentages; the
+    visibility AUC is the mean over pairs that have in-image and other points)."""
+    encode, logits_fn = _pair_functions(config)
     image_hw = tuple(config.model.image_hw)
-    counts, used = np.zeros(7, np.int64), 0
+    totals, aucs, used = {}, [], 0
     for index, (_, entry) in enumerate(queries):
         best = int(np.argmax(coverage[index]))
         if coverage[index, best] < config.data.positive_min_coverage:
             continue
         pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
-        patch_desc = encode(params, pixels).patch_desc
-        patch_class, _, best_patch = jax.device_get(
-            classify(params, db.point_desc[best][None].astype(np.float32), patch_desc))
-        out = types.SimpleNamespace(retrieved=np.array([best]), patch_class=patch_class, best_patch=best_patch,
-                                    match_valid=np.zeros(1, bool), match_index=np.zeros(1, np.int32),
-                                    x2d=np.zeros((1, 2), np.float32))
-        counts += _point_accuracies(out, label_fn, db, entry.pose_cw, K, benchmark.load_submap(entry.pointcloud_path),
-                                    config.model.num_points)
+        logits = np.asarray(logits_fn(params, db.point_desc[best].astype(np.float32), encode(params, pixels)))
+        own, own_valid = batching.submap_in_frame(benchmark.load_submap(entry.pointcloud_path), config.model.num_points,
+                                                  0, db.centroid[best])
+        label, _ = jax.device_get(label_fn(db.points[best][None], db.valid[best][None],
+                                           _local_pose(entry.pose_cw, db.centroid[best]).astype(np.float32),
+                                           K.astype(np.float32), own, own_valid))
+        stats = pair_statistics(logits, label[0], db.valid[best])
+        aucs.append(stats.pop("auc"))
+        totals = {k: totals.get(k, 0) + v for k, v in stats.items()}
         used += 1
-    return {"pair_queries": used, "pair_patch_accuracy": metrics.ratio(counts[0], counts[1]),
-            "pair_patch_accuracy_always_not_in_image": metrics.ratio(counts[4], counts[1]),
-            "pair_patch_accuracy_in_image": metrics.ratio(counts[5], counts[6])}
+    if not used:
+        return {"pair_queries": 0}
+    num_patches = int(np.prod(EP2PLoc(config.model).patch_grid(image_hw)))
+    finite = [a for a in aucs if np.isfinite(a)]
+    return {"pair_queries": used, "pair_patch_accuracy": metrics.ratio(totals["correct"], totals["counted"]),
+            "pair_patch_accuracy_always_not_in_image": metrics.ratio(totals["always_out"], totals["counted"]),
+            "pair_patch_accuracy_in_image": metrics.ratio(totals["top1"], totals["in_image"]),
+            f"pair_patch_top{TOP_K_PATCHES}_in_image": metrics.ratio(totals["topk"], totals["in_image"]),
+            f"pair_patch_chance_top{TOP_K_PATCHES}": 100.0 * min(TOP_K_PATCHES, num_patches) / num_patches,
+            "pair_visibility_auc": float(np.mean(finite)) if finite else float("nan")}
 
 
 # ---------------------------------------------------------------------------- evaluation

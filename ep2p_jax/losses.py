@@ -45,16 +45,38 @@ def global_triplet_loss(image_global, submap_global, area, all_submap_global, al
     return jnp.mean(per_anchor)
 
 
-def patch_loss(logits: jax.Array, labels: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """L_patch: cross-entropy over P + 1 classes (class 0 = not in image) and accuracy.
+PATCH_LOSSES = ("joint", "factorised")
 
-    logits: f[M, P+1], labels: i32[M], valid: bool[M] -> (mean CE f[], accuracy f[]).
+
+def patch_loss(logits: jax.Array, labels: jax.Array, valid: jax.Array, kind: str = "joint",
+               visibility_weight: float = 1.0) -> tuple[jax.Array, jax.Array]:
+    """L_patch and the accuracy; logits: f[M, P+1], labels: i32[M], valid: bool[M] -> (f[], f[]).
+
+    "joint" (the paper): cross-entropy over P + 1 classes, class 0 = not in image.
+    "factorised" (ours; DeepI2P, CorrI2P): the same distribution read as p(in image) = 1 - p(0)
+    times p(patch | in image): visibility_weight x a class-balanced binary cross-entropy (the
+    mean over in-image points and the mean over the others, averaged; VP2P/CorrI2P balance
+    their overlap scores) + the patch cross-entropy given "in image" over the in-image points
+    only. With 30-95 % of a submap's points outside the image, the joint loss is minimised
+    early by answering "not in image" everywhere; here neither part rewards that.
     """
+    if kind not in PATCH_LOSSES:
+        raise ValueError(f"loss.patch_loss must be one of {PATCH_LOSSES}, got {kind!r}")
     log_probs = jax.nn.log_softmax(logits, axis=-1)
     nll = -jnp.take_along_axis(log_probs, labels[:, None], axis=-1)[:, 0]
     count = jnp.maximum(jnp.sum(valid), 1)
     correct = (jnp.argmax(logits, axis=-1) == labels) & valid
-    return jnp.sum(jnp.where(valid, nll, 0.0)) / count, jnp.sum(correct) / count
+    accuracy = jnp.sum(correct) / count
+    if kind == "joint":
+        return jnp.sum(jnp.where(valid, nll, 0.0)) / count, accuracy
+    in_image, outside = valid & (labels > 0), valid & (labels == 0)
+    log_in = jax.nn.logsumexp(log_probs[:, 1:], axis=-1)  # log p(in image)
+
+    def mean(values, mask):
+        return jnp.sum(jnp.where(mask, values, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+    visibility = 0.5 * (mean(-log_in, in_image) + mean(-log_probs[:, 0], outside))
+    return visibility_weight * visibility + mean(nll - (-log_in), in_image), accuracy
 
 
 def patch_diagnostics(logits: jax.Array, labels: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -211,14 +233,27 @@ def kl_loss(rng, point_desc, points, patch_desc, patch_class, pose_gt, K, valid,
                     position_err)
 
 
-def item_losses(rng, params, model, image_enc, point_enc, positive, K, config):
-    """Patch, pixel and KL terms of one item (no batch dim); returns a dict of scalars."""
+def _from_step(step, start: int, term, skipped):
+    """term() from step `start` on, else skipped() (same structure): a lax.cond, so the skipped
+    branch costs nothing at run time; start <= 0 calls term() directly (no cond at all)."""
+    if start <= 0 or step is None:
+        return term()
+    return jax.lax.cond(step >= start, lambda _: term(), lambda _: skipped(), None)
+
+
+def item_losses(rng, params, model, image_enc, point_enc, positive, K, config, step=None):
+    """Patch, pixel and KL terms of one item (no batch dim); returns a dict of scalars.
+
+    step: i32[] training step, for the curriculum (loss.pixel_start_step, loss.kl_start_step);
+    None = every term on."""
     image_hw = tuple(config.model.image_hw)
     stride = model.stride
     loss_cfg = config.loss
     point_valid = point_enc.point_valid
-    logits = model.apply(params, point_enc.point_desc, image_enc.patch_desc, method=EP2PLoc.classify_patches)
-    ce, accuracy = patch_loss(logits, positive.patch_label, point_valid)
+    logits = model.apply(params, point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc,
+                         method=EP2PLoc.classify_patches)
+    ce, accuracy = patch_loss(logits, positive.patch_label, point_valid, loss_cfg.patch_loss,
+                              loss_cfg.visibility_weight)
     in_image = point_valid & (positive.patch_label > 0)
     prior_ce, in_image_accuracy = patch_diagnostics(logits, positive.patch_label, point_valid)
     always_out = jnp.sum(point_valid & (positive.patch_label == 0)) / jnp.maximum(jnp.sum(point_valid), 1)
@@ -227,17 +262,18 @@ def item_losses(rng, params, model, image_enc, point_enc, positive, K, config):
     index, selected = select_points(pixel_rng, in_image, loss_cfg.pixel_points)
     uv = positive.uv[index]
     uv_neg, found = negative_pixels(negative_rng, uv, image_hw, stride / 2.0)
-    pixel = pixel_triplet_loss(point_enc.point_desc[index], image_enc.patch_desc, uv, uv_neg, selected & found,
-                               model=model, params=params, image_hw=image_hw, stride=stride,
-                               margin=loss_cfg.margin)
+    pixel = _from_step(step, loss_cfg.pixel_start_step, lambda: pixel_triplet_loss(
+        point_enc.point_desc[index], image_enc.patch_desc, uv, uv_neg, selected & found, model=model, params=params,
+        image_hw=image_hw, stride=stride, margin=loss_cfg.margin), lambda: jnp.zeros((), jnp.float32))
 
     index, selected = select_points(kl_select_rng, in_image, loss_cfg.kl_points)
-    kl = kl_loss(kl_rng, point_enc.point_desc[index], positive.points[index], image_enc.patch_desc,
-                 positive.patch_label[index], positive.pose_gt, K, selected, model=model, params=params,
-                 image_hw=image_hw, stride=stride, temperature=loss_cfg.match_temperature,
-                 num_samples=loss_cfg.kl_samples,
-                 huber_delta=loss_cfg.huber_delta if loss_cfg.huber_delta > 0 else None,
-                 max_steps=config.train.pnp_max_steps)
+    zero = jnp.zeros((), jnp.float32)
+    kl = _from_step(step, loss_cfg.kl_start_step, lambda: kl_loss(
+        kl_rng, point_enc.point_desc[index], positive.points[index], image_enc.patch_desc,
+        positive.patch_label[index], positive.pose_gt, K, selected, model=model, params=params,
+        image_hw=image_hw, stride=stride, temperature=loss_cfg.match_temperature,
+        num_samples=loss_cfg.kl_samples, huber_delta=loss_cfg.huber_delta if loss_cfg.huber_delta > 0 else None,
+        max_steps=config.train.pnp_max_steps), lambda: KLOutput(zero, zero, zero, jnp.zeros((), bool), zero))
     return {"patch": ce, "patch_accuracy": accuracy, "patch_accuracy_baseline": always_out,
             "patch_prior_ce": prior_ce, "patch_accuracy_in_image": in_image_accuracy,
             "pixel": pixel, "kl": kl.loss, "kl_cost_gt": kl.cost_gt, "kl_ess": kl.ess,
@@ -277,11 +313,11 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     # local batch size, so N devices reproduce the 1-device numbers bit for bit instead of
     # drifting through Adam and the PnP (vmapped batches of 1 and 2 round differently).
     def encode(item):
-        image, points, valid = item
+        image, points, valid, colours = item
         return (model.apply(params, image, method=EP2PLoc.encode_image),
-                model.apply(params, points, valid, method=EP2PLoc.encode_points))
+                model.apply(params, points, valid, colours, method=EP2PLoc.encode_points))
 
-    image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid))
+    image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours))
 
     all_global, all_area = point_enc.global_desc, area
     if axis_name is not None:
@@ -290,7 +326,8 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     global_term = global_triplet_loss(image_enc.global_desc, point_enc.global_desc, area, all_global, all_area,
                                       config.loss.margin)
 
-    per_item = jax.lax.map(lambda a: item_losses(a[0], params, model, a[1], a[2], a[3], a[4], config),
+    step = None if kl_state is None else kl_state[1]
+    per_item = jax.lax.map(lambda a: item_losses(a[0], params, model, a[1], a[2], a[3], a[4], config, step),
                            (item_rngs, image_enc, point_enc, positives, K))
     metrics = {name: jnp.mean(value) for name, value in per_item.items()}
     metrics["global"] = global_term
@@ -303,8 +340,11 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
         used = jnp.sum(per_item["kl_used"])
         if axis_name is not None:  # every device divides by the same global-batch mean
             cost_sum, used = jax.lax.pmean(cost_sum, axis_name), jax.lax.pmean(used, axis_name)
+        # bias correction counts the steps since the KL term started (loss.kl_start_step): the
+        # average starts at 0 then, not at step 0
+        ema, norm_step = kl_state[0], jnp.maximum(kl_state[1] - max(int(weights.kl_start_step), 0), 0)
         metrics["kl_norm_ema"], metrics["kl_norm"] = kl_normaliser(
-            *kl_state, cost_sum / jnp.maximum(used, 1e-6), weights.kl_norm_momentum, has_cost=used > 0)
+            ema, norm_step, cost_sum / jnp.maximum(used, 1e-6), weights.kl_norm_momentum, has_cost=used > 0)
         kl_term = kl_term / metrics["kl_norm"]
     loss = (weights.global_weight * global_term + weights.patch_weight * metrics["patch"]
             + weights.pixel_weight * metrics["pixel"] + weights.kl_weight * kl_term)

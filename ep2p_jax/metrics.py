@@ -77,6 +77,23 @@ def pixel_accuracy(predicted_uv: np.ndarray, has_prediction: np.ndarray, true_uv
     return int(correct.sum()), int(in_image.sum())
 
 
+def roc_auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of score f[N] for the positives bool[N] (ties count half):
+    the probability that a random positive scores above a random negative; NaN without both."""
+    score, positive = np.asarray(score, np.float64), np.asarray(positive, bool)
+    num_pos, num_neg = int(positive.sum()), int((~positive).sum())
+    if num_pos == 0 or num_neg == 0:
+        return float("nan")
+    order = np.argsort(score, kind="stable")
+    ranks = np.empty(len(score))
+    sorted_scores = score[order]
+    # average ranks over ties (1-based), the Mann-Whitney U form
+    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
+    average = first + (counts + 1) / 2.0
+    ranks[order] = np.repeat(average, counts)
+    return float((ranks[positive].sum() - num_pos * (num_pos + 1) / 2.0) / (num_pos * num_neg))
+
+
 def ratio(correct: int, counted: int) -> float:
     """Percent, 0 when nothing was counted."""
     return 100.0 * correct / counted if counted else 0.0

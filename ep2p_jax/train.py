@@ -405,6 +405,11 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         config.data.root, config.data.split_dir, train_areas, tuple(config.model.image_hw),
         config.model.num_points, config.data.visible_distance, config.data.positive_min_coverage, config.seed,
         splits=tuple(config.data.train_splits))
+    if config.model.point.colour_features and not data.has_colours:
+        raise FileNotFoundError(
+            f"model.point.colour_features is on but the benchmark in {config.data.root} has no point colours "
+            f"(<area>/pointcloud_rgb/): regenerate it (python -m data_prep.synthetic --out {config.data.root} "
+            f"--overwrite) or set --config.model.point.colour_features=False")
 
     # -- model, optimizer, state (restored when the workdir has a checkpoint)
     root_rng = jax.random.PRNGKey(config.seed)

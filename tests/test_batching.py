@@ -162,3 +162,35 @@ def test_training_set_can_read_the_test_splits_of_training_areas(tiny_benchmark,
         assert query in candidates and (both.area_of[candidates] == both.area_of[query]).all()
     with pytest.raises(ValueError, match="splits must be"):
         batching.build_training_set(tiny_benchmark, "files", areas, IMAGE_HW, NUM_POINTS, 10.0, 0.25, splits=("val",))
+
+
+def test_colours_follow_their_points_through_fitting_ipr_and_compaction(training_set):
+    """The tiny benchmark has colours; `fit_colours` keeps `fit_submap`'s rows, and after IPR and
+    compaction each kept point still carries its own colour (checked by writing colours that
+    encode each point's index)."""
+    assert training_set.has_colours
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(300, 3))
+    colours = rng.integers(0, 256, (300, 3)).astype(np.uint8)
+    fitted, valid, centre = batching.fit_submap(points, 200, seed=9)
+    fitted_colours = batching.fit_colours(colours, 300, 200, seed=9)
+    rows = [int(np.flatnonzero(np.all(np.isclose(points - centre, p), axis=1))[0]) for p in fitted]
+    np.testing.assert_allclose(fitted_colours, (colours[rows] / 255.0 - 0.5) / 0.5, atol=1e-6)
+    padded = batching.fit_colours(colours[:50], 50, 200, seed=9)
+    assert (padded[50:] == 0).all() and np.abs(padded[:50]).max() <= 1.0
+    assert (batching.fit_colours(None, 50, 200, seed=9) == 0).all()
+
+    queries, positives = batching.batch_indices(training_set, 0, 3, 2)
+    batch = batching.load_batch(training_set, queries, positives)
+    assert np.abs(batch.colours[batch.points_valid]).sum() > 0
+    # colour = 0.05 x the point's own host-centred coordinates; after IPR, compaction and the device
+    # centring (points - mean) every kept point's colour - 0.05 x its point is the same vector
+    code = (0.05 * batch.points * batch.points_valid[..., None]).astype(np.float32)
+    out = jax.jit(lambda b: batching.prepare_positives(b, image_hw=IMAGE_HW, budget=512, stride=16))(
+        batching.Batch(*(jnp.asarray(f) for f in batch._replace(colours=code))))
+    for item in range(2):
+        kept = np.asarray(out.valid[item])
+        assert kept.sum() > 50
+        residual = np.asarray(out.colours[item])[kept] - 0.05 * np.asarray(out.points[item])[kept]
+        np.testing.assert_allclose(residual, np.broadcast_to(residual.mean(0), residual.shape), atol=1e-5)
+        assert (np.asarray(out.colours[item])[~kept] == 0).all()

@@ -149,3 +149,24 @@ def test_bad_submaps(tmp_path):
     (tmp_path / "points.ply").write_text("ply")
     with pytest.raises(benchmark.BenchmarkFormatError, match="unknown suffix"):
         benchmark.load_submap(tmp_path / "points.ply")
+
+
+def test_point_colours_beside_the_submap_files(tmp_path):
+    """<area>/pointcloud/<name>.npy -> <area>/pointcloud_rgb/<name>.npy; absent = None; a file that
+    does not fit the submap is an error naming it."""
+    cloud = tmp_path / "area_1" / "pointcloud" / "view.npy"
+    cloud.parent.mkdir(parents=True)
+    np.save(cloud, np.zeros((5, 3)))
+    expected = tmp_path / "area_1" / "pointcloud_rgb" / "view.npy"
+    assert benchmark.colour_path(cloud) == str(expected)
+    assert benchmark.colour_path(str(cloud).replace(".npy", ".bin")) == str(expected)
+    assert benchmark.load_submap_colours(cloud, 5) is None
+    expected.parent.mkdir()
+    colours = np.arange(15, dtype=np.uint8).reshape(5, 3)
+    np.save(expected, colours)
+    np.testing.assert_array_equal(benchmark.load_submap_colours(cloud, 5), colours)
+    with pytest.raises(benchmark.BenchmarkFormatError, match=r"uint8\[4, 3\]"):
+        benchmark.load_submap_colours(cloud, 4)
+    np.save(expected, colours.astype(np.float32))
+    with pytest.raises(benchmark.BenchmarkFormatError, match="pointcloud_rgb"):
+        benchmark.load_submap_colours(cloud, 5)

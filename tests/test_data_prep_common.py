@@ -271,3 +271,42 @@ def test_write_split_keeps_symlinked_images_relative_and_rejects_outside_paths(t
     outside = common.SplitEntry(str(raw), "a/pointcloud/v.npy", np.eye(4), K_SMALL)
     with pytest.raises(ValueError, match="not under the benchmark root"):
         common.format_split_line(root, outside)
+
+
+def test_downsampling_carries_attributes_as_voxel_means():
+    """Attributes (colours) are averaged over each voxel like the coordinates, follow the lowest-z
+    cut, and never change the points (brute force over the voxels)."""
+    rng = np.random.default_rng(3)
+    points = rng.uniform(0, 4, (3000, 3))
+    attributes = rng.uniform(0, 255, (3000, 3))
+    plain = common.downsample_to_count(points, 500)
+    carried, means = common.downsample_to_count(points, 500, attributes)
+    np.testing.assert_array_equal(carried, plain)
+    leaf = common.find_leaf_size(points, 500)
+    for row in rng.choice(len(carried), 20, replace=False):  # the voxel of each output centroid
+        # a centroid lies inside its voxel (and the bounds, hence the grid, stay those of points)
+        keys = common.linear_voxel_keys(np.vstack([points, carried[row]]), leaf)
+        voxel = keys[:-1] == keys[-1]
+        np.testing.assert_allclose(points[voxel].mean(0), carried[row], atol=1e-9)
+        np.testing.assert_allclose(attributes[voxel].mean(0), means[row], atol=1e-9)
+    submap = common.make_submap(points[:100], 256, np.random.default_rng(5))
+    padded, padded_attributes = common.make_submap(points[:100], 256, np.random.default_rng(5), attributes[:100])
+    np.testing.assert_array_equal(padded, submap)
+    for point, attribute in zip(padded, padded_attributes):  # duplicates keep their own attributes
+        source = np.flatnonzero(np.all(points[:100] == point, axis=1))[0]
+        np.testing.assert_array_equal(attributes[source], attribute)
+    with pytest.raises(ValueError, match="attributes"):
+        common.downsample_to_count(points, 500, attributes[:10])
+
+
+def test_frustum_points_index_into_the_original_array():
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-5, 5, (5000, 3))
+    index = common.BlockIndex.build(points, block_size_m=2.0)
+    pose = np.eye(4)
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+    inside, rows = index.frustum_points(pose, K, (64, 64), 4.0, return_index=True)
+    np.testing.assert_array_equal(points[rows], inside)
+    np.testing.assert_array_equal(index.frustum_points(pose, K, (64, 64), 4.0), inside)
+    uv, z = common.project_np(points, pose, K)
+    assert set(rows.tolist()) == set(np.flatnonzero(common.frustum_mask(uv, z, (64, 64), 4.0)).tolist())

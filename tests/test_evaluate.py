@@ -136,3 +136,21 @@ def test_pair_accuracies_use_the_best_covering_submap_of_each_query(evaluated, t
     assert run["pair_patch_accuracy_always_not_in_image"] < run["patch_accuracy_always_not_in_image"]
     text = (workdir / "eval" / "results.md").read_text()
     assert f"{run['pair_queries']} queries each with its best-covering submap | {run['pair_patch_accuracy']:.1f} |" in text
+
+
+def test_pair_statistics_hand_case():
+    """Best and top-2 patches of in-image points, the always-"not in image" count and the AUC."""
+    from ep2p_jax import evaluate
+
+    logits = np.array([[0.0, 3.0, 1.0, 0.5],   # label 1: top-1 hit; p_out lowest
+                       [0.0, 1.0, 3.0, 2.0],   # label 3: second best -> top-2 only
+                       [5.0, 0.0, 0.0, 0.0],   # label 0, argmax 0: correct
+                       [1.0, 0.0, 2.0, 0.0],   # label 0, argmax 2
+                       [9.0, 9.0, 9.0, 9.0]])  # invalid
+    label = np.array([1, 3, 0, 0, 2])
+    valid = np.array([True, True, True, True, False])
+    stats = evaluate.pair_statistics(logits, label, valid, top_k=2)
+    assert stats["counted"] == 4 and stats["correct"] == 2 and stats["always_out"] == 2 and stats["in_image"] == 2
+    assert stats["top1"] == 1 and stats["topk"] == 2
+    # p_out: row 0 ~0.04, row 1 ~0.03, row 2 ~0.98, row 3 ~0.23: in-image points rank first
+    assert stats["auc"] == 1.0

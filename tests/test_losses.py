@@ -199,3 +199,40 @@ def test_kl_loss_with_exact_correspondences_matches_pnp_kl():
         jnp.arange(40) < 3, model=model, params=None, image_hw=(64, 64), stride=stride, temperature=1e-3,
         num_samples=16, huber_delta=None, max_steps=5).loss))(point_desc)
     np.testing.assert_array_equal(np.asarray(grad), 0.0)
+
+
+def test_factorised_patch_loss_is_balanced_visibility_plus_in_image_patch_ce():
+    """NumPy reference: w * (mean_in -log p_in + mean_out -log p_out) / 2 + mean_in -log p(c | in),
+    p_in = 1 - softmax[0]; invalid rows ignored; the accuracy is the joint argmax's."""
+    rng = np.random.default_rng(1)
+    logits = rng.normal(size=(12, 6)).astype(np.float32) * 2
+    labels = np.array([0, 1, 2, 0, 5, 0, 3, 0, 0, 4, 2, 0])
+    valid = np.array([1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0], bool)
+    loss, accuracy = losses.patch_loss(jnp.asarray(logits), jnp.asarray(labels), jnp.asarray(valid), "factorised", 2.0)
+    prob = np.exp(logits - logits.max(1, keepdims=True)).astype(np.float64)
+    prob /= prob.sum(1, keepdims=True)
+    inside, outside = valid & (labels > 0), valid & (labels == 0)
+    p_in = 1 - prob[:, 0]
+    visibility = 0.5 * (np.mean(-np.log(p_in[inside])) + np.mean(-np.log(prob[outside, 0])))
+    conditional = np.mean(-np.log(prob[inside, labels[inside]] / p_in[inside]))
+    np.testing.assert_allclose(float(loss), 2.0 * visibility + conditional, rtol=1e-5)
+    np.testing.assert_allclose(float(accuracy), np.mean(np.argmax(logits[valid], 1) == labels[valid]), rtol=1e-6)
+    joint, _ = losses.patch_loss(jnp.asarray(logits), jnp.asarray(labels), jnp.asarray(valid))
+    np.testing.assert_allclose(float(joint), np.mean(-np.log(prob[valid, labels[valid]])), rtol=1e-5)
+    with pytest.raises(ValueError, match="loss.patch_loss"):
+        losses.patch_loss(jnp.asarray(logits), jnp.asarray(labels), jnp.asarray(valid), "focal")
+
+
+def test_from_step_runs_the_term_only_from_its_start():
+    calls = []
+
+    def term():
+        calls.append(1)
+        return jnp.float32(3.0)
+
+    skipped = lambda: jnp.float32(0.0)  # noqa: E731
+    fn = jax.jit(lambda step: losses._from_step(step, 5, term, skipped))
+    assert float(fn(jnp.int32(4))) == 0.0 and float(fn(jnp.int32(5))) == 3.0 and float(fn(jnp.int32(9))) == 3.0
+    assert float(losses._from_step(jnp.int32(0), 0, term, skipped)) == 3.0  # start 0: no cond, always on
+    grad = jax.grad(lambda x, step: losses._from_step(step, 5, lambda: x * x, lambda: jnp.zeros(())), 0)
+    assert float(grad(2.0, jnp.int32(4))) == 0.0 and float(grad(2.0, jnp.int32(6))) == 4.0

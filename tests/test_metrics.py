@@ -65,3 +65,14 @@ def test_ratio_and_jsonable():
     value = {"a": [np.float32(1.5), math.inf], "b": {"c": np.int64(3), "d": math.nan}}
     text = json.dumps(metrics.jsonable(value), allow_nan=False)
     assert json.loads(text) == {"a": [1.5, None], "b": {"c": 3, "d": None}}
+
+
+def test_roc_auc_equals_the_pairwise_count_with_ties():
+    rng = np.random.default_rng(0)
+    score = rng.integers(0, 6, 200).astype(float)  # many ties
+    positive = rng.random(200) < 0.3
+    pos, neg = score[positive], score[~positive]
+    pairs = (pos[:, None] > neg[None]).sum() + 0.5 * (pos[:, None] == neg[None]).sum()
+    assert metrics.roc_auc(score, positive) == pytest.approx(pairs / (len(pos) * len(neg)), abs=1e-12)
+    assert metrics.roc_auc(np.arange(4.0), np.array([0, 0, 1, 1], bool)) == 1.0
+    assert math.isnan(metrics.roc_auc(np.arange(3.0), np.zeros(3, bool)))

@@ -133,3 +133,32 @@ def test_chunked_pairwise_logits_equal_direct():
     chunked = jax.jit(lambda a: heads._pairwise_logits(a, b, w, chunk=16))(a)  # 70 = 4 chunks + 6
     direct = (np.maximum(a[:, None] + b[None], 0) * w).sum(-1)
     np.testing.assert_allclose(np.asarray(chunked), direct, rtol=1e-5, atol=1e-5)
+
+
+def test_visibility_head_gives_the_factorised_distribution():
+    """visibility_hidden > 0: class 0 = log(1 - sigmoid(v)), class c = log(sigmoid(v)) + log softmax of
+    the patch logits, v from [point, image context] (NumPy reference); probabilities sum to one and
+    depend on the image context."""
+    rng = np.random.default_rng(7)
+    points = rng.normal(size=(9, 6)).astype(np.float32)
+    patches = rng.normal(size=(5, 6)).astype(np.float32)
+    context = rng.normal(size=(4,)).astype(np.float32)
+    module = heads.PatchClassifier((8,), cosine_scale=10.0, visibility_hidden=16)
+    params = module.init(jax.random.key(3), points, patches, context=context)
+    out = np.asarray(jax.jit(lambda p, c: module.apply(p, points, patches, context=c))(params, context), np.float64)
+    assert out.shape == (9, 6) and "not_in_image" not in params["params"]
+    np.testing.assert_allclose(np.log(np.exp(out).sum(1)), 0.0, atol=1e-5)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    pairs = np.concatenate(np.broadcast_arrays(points[:, None], patches[None]), -1)
+    mlp = np.maximum(pairs @ p["first_kernel"] + p["first_bias"], 0) @ p["out_kernel"][:, 0] + p["out_bias"][0]
+    patch_logits = mlp + np.exp(p["cosine_log_scale"]) * points @ patches.T
+    hidden = np.maximum(np.concatenate([points, np.broadcast_to(context, (9, 4))], 1)
+                        @ p["visibility_hidden"]["kernel"] + p["visibility_hidden"]["bias"], 0)
+    v = (hidden @ p["visibility_out"]["kernel"] + p["visibility_out"]["bias"])[:, 0]
+    log_softmax = patch_logits - np.log(np.exp(patch_logits).sum(1, keepdims=True))
+    np.testing.assert_allclose(out[:, 0], np.log(1 - 1 / (1 + np.exp(-v))), atol=1e-4)
+    np.testing.assert_allclose(out[:, 1:], np.log(1 / (1 + np.exp(-v)))[:, None] + log_softmax, atol=1e-4)
+    other = np.asarray(module.apply(params, points, patches, context=-context))
+    assert np.abs(other[:, 0] - out[:, 0]).max() > 1e-4
+    with pytest.raises(ValueError, match="needs the image's global descriptor"):
+        module.apply(params, points, patches)

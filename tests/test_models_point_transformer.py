@@ -151,3 +151,31 @@ def test_coordinate_features_are_an_extra_input_of_the_position_mlp(inputs):
     np.testing.assert_allclose(zero, np.asarray(jax.jit(plain.apply)(params, points, valid)[0]), atol=1e-5)
     aware = np.asarray(apply(with_rows(extra), points, valid)[0])
     assert np.abs(aware - zero)[valid].max() > 1e-3
+
+
+def test_colour_features_are_an_extra_input_of_the_position_mlp(inputs):
+    """colour_features: the position MLP also reads the point colours (3 kernel rows more); zero
+    rows give the plain encoder, non-zero ones make descriptors depend on colour; missing colours fail."""
+    points, valid, _ = inputs
+    config = configs.tiny()
+    plain = ep2p.build_point_encoder(config)
+    example = (jax.ShapeDtypeStruct((NUM_POINTS, 3), jnp.float32), jax.ShapeDtypeStruct((NUM_POINTS,), bool))
+    params = testing.random_params(plain, *example, seed=0)
+    module = plain.clone(colour_features=True)
+    extra = testing.random_params(module, *example, jax.ShapeDtypeStruct((NUM_POINTS, 3), jnp.float32),
+                                  seed=5)["params"]["Dense_0"]["kernel"][3:]
+    assert extra.shape == (3, config.point.enc_dim)
+    first = params["params"]["Dense_0"]
+
+    def with_rows(rows):
+        return {"params": {**params["params"], "Dense_0": {**first, "kernel": jnp.concatenate([first["kernel"], rows])}}}
+
+    colours = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (NUM_POINTS, 3)), jnp.float32)
+    apply = jax.jit(module.apply)
+    zero = np.asarray(apply(with_rows(jnp.zeros_like(extra)), points, valid, colours)[0])
+    np.testing.assert_allclose(zero, np.asarray(jax.jit(plain.apply)(params, points, valid)[0]), atol=1e-5)
+    seeing = np.asarray(apply(with_rows(extra), points, valid, colours)[0])
+    other = np.asarray(apply(with_rows(extra), points, valid, -colours)[0])
+    assert np.abs(seeing - other)[valid].max() > 1e-3
+    with pytest.raises(ValueError, match="colour_features needs point colours"):
+        module.apply(with_rows(extra), points, valid)

@@ -244,3 +244,37 @@ def test_depth_png_encoding():
     encoded = synthetic_render.depth_to_png(depth)
     assert encoded.dtype == np.uint16
     assert encoded.tolist() == [[0, 512, 65535], [65534, 1280, 65534]]
+
+
+def test_point_colours_agree_with_the_rendered_images(tiny):
+    """Every submap has u8 colours; for its points visible in its own view (rendered depth), the
+    stored material colour has the chromaticity of the pixel (the image is that colour lit by
+    grey light and gamma-encoded): far closer than the colours of other visible points."""
+    root, metadata, _ = tiny
+    assert metadata["format_version"] == 2 and metadata["point_colours"] is True
+    pixels, colours = [], []
+    for area, which, entry in _entries(root, metadata):
+        points = benchmark.load_submap(entry.pointcloud_path)
+        rgb = benchmark.load_submap_colours(entry.pointcloud_path, len(points))
+        assert rgb is not None and rgb.dtype == np.uint8 and rgb.shape == points.shape
+        image = cv2.imread(entry.image_path)[:, :, ::-1].astype(np.float64)
+        depth = cv2.imread(str(_depth_path(entry)), cv2.IMREAD_UNCHANGED).astype(np.float64) / 512.0
+        uv, z = common.project_np(points, entry.pose_cw, entry.K)
+        index = np.rint(uv).astype(int)
+        inside = (z > 0) & (index[:, 0] >= 0) & (index[:, 0] < image.shape[1]) & (index[:, 1] >= 0) \
+            & (index[:, 1] < image.shape[0])
+        seen = np.flatnonzero(inside)
+        visible = seen[np.abs(depth[index[seen, 1], index[seen, 0]] - z[seen]) < 0.02 * z[seen]]
+        pixels.append(image[index[visible, 1], index[visible, 0]])
+        colours.append(rgb[visible].astype(np.float64))
+    pixels, colours = np.concatenate(pixels), np.concatenate(colours)
+    assert len(pixels) > 10000
+
+    def chroma(rgb):
+        return rgb / np.maximum(rgb.sum(axis=1, keepdims=True), 1.0)
+
+    error = np.abs(chroma(pixels) - chroma(colours)).sum(axis=1)
+    shuffled = np.abs(chroma(pixels) - chroma(colours[np.random.default_rng(0).permutation(len(colours))])).sum(1)
+    assert np.median(error) < 0.5 * np.median(shuffled), (np.median(error), np.median(shuffled))
+    map_colours = np.load(root / "area_1" / synthetic.MAP_COLOUR_FILE)
+    assert map_colours.dtype == np.uint8 and map_colours.shape == np.load(root / "area_1" / "map.npy").shape

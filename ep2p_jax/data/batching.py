@@ -9,6 +9,7 @@ compaction into the point budget, centring, and the patch labels under the query
 from __future__ import annotations
 
 import dataclasses
+import os
 import queue
 import threading
 from typing import Iterator, NamedTuple, Sequence
@@ -34,6 +35,7 @@ class TrainingSet:
     positives: tuple[np.ndarray, ...]  # per entry: i32[k] entry indices (always includes itself)
     image_hw: tuple[int, int]  # network input size (images resized, K scaled)
     num_points: int  # submap size M fed to IPR
+    has_colours: bool = False  # every submap has point colours (benchmark.load_submap_colours)
 
 
 class Batch(NamedTuple):
@@ -50,6 +52,9 @@ class Batch(NamedTuple):
     # the query's own submap in the same frame: the occluders of the labels (`patch_labels`)
     query_points: np.ndarray  # f32[B, M, 3]
     query_points_valid: np.ndarray  # bool[B, M]
+    # the positive's point colours in [-1, 1] like the images (`fit_colours`; 0 in padding and
+    # where the benchmark has none: `TrainingSet.has_colours`)
+    colours: np.ndarray  # f32[B, M, 3]
 
 
 def view_coverage(points: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, image_hw, max_depth: float) -> jax.Array:
@@ -76,13 +81,14 @@ def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num
     if len(areas) < 2:
         raise ValueError(f"training needs at least 2 areas (negatives come from other areas), got {list(areas)}")
     rng = np.random.default_rng(seed)
-    entries, area_of, positives = [], [], []
+    entries, area_of, positives, coloured = [], [], [], True
     for area_index, area in enumerate(areas):
         area_entries = [entry for split in splits for entry in benchmark.read_split(root, split_dir, area, split)]
         first = len(entries)
         samples, poses, Ks, sizes = [], [], [], []
         for entry in area_entries:
             points = benchmark.load_submap(entry.pointcloud_path)
+            coloured = coloured and os.path.isfile(benchmark.colour_path(entry.pointcloud_path))
             pick = rng.choice(len(points), size=min(COVERAGE_SAMPLE_POINTS, len(points)), replace=False)
             samples.append(np.resize(points[pick], (COVERAGE_SAMPLE_POINTS, 3)))
             poses.append(entry.pose_cw)
@@ -104,7 +110,7 @@ def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num
         entries.extend(area_entries)
         area_of.extend([area_index] * len(area_entries))
     return TrainingSet(tuple(entries), tuple(areas), np.asarray(area_of, np.int32), tuple(positives),
-                       tuple(int(n) for n in image_hw), int(num_points))
+                       tuple(int(n) for n in image_hw), int(num_points), bool(coloured))
 
 
 def _image_hw(path: str) -> tuple[int, int]:
@@ -148,6 +154,10 @@ def _load_item(data: TrainingSet, query: int, positive: int):
     _, submap_K = benchmark.load_image(positive_entry.image_path, data.image_hw, positive_entry.K)
     points = benchmark.load_submap(positive_entry.pointcloud_path)
     padded, valid, centre = fit_submap(points, data.num_points, positive)
+    colours = None
+    if data.has_colours:
+        colours = benchmark.load_submap_colours(positive_entry.pointcloud_path, len(points))
+    colours = fit_colours(colours, len(points), data.num_points, positive)
     # The query's own submap (everything its camera sees, hidden points included) in the
     # positive's frame: a positive from behind a wall has no points of that wall, so IPR on the
     # positive alone would label it visible (measured: 14 of 60 items mostly mislabelled).
@@ -161,7 +171,7 @@ def _load_item(data: TrainingSet, query: int, positive: int):
 
     return (image, K.astype(np.float32), centred(query_entry.pose_cw).astype(np.float32),
             padded.astype(np.float32), valid, centred(positive_entry.pose_cw).astype(np.float32),
-            submap_K.astype(np.float32), np.int32(data.area_of[query]), own, own_valid)
+            submap_K.astype(np.float32), np.int32(data.area_of[query]), own, own_valid, colours)
 
 
 def fit_submap(points: np.ndarray, num_points: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -172,13 +182,33 @@ def fit_submap(points: np.ndarray, num_points: int, seed: int) -> tuple[np.ndarr
     Shared by training positives and the localization database.
     """
     valid = np.arange(num_points) < len(points)
-    if len(points) > num_points:  # more than the configured M: a deterministic subsample
-        points = points[np.random.default_rng(seed).choice(len(points), num_points, replace=False)]
+    rows = _subsample_rows(len(points), num_points, seed)
+    if rows is not None:  # more than the configured M: a deterministic subsample
+        points = points[rows]
         valid[:] = True
     centre = points.mean(axis=0)
     padded = np.zeros((num_points, 3))
     padded[: min(num_points, len(points))] = points[:num_points] - centre
     return padded.astype(np.float32), valid, centre
+
+
+def _subsample_rows(count: int, num_points: int, seed: int) -> np.ndarray | None:
+    """The rows `fit_submap` keeps of a submap with more than num_points points (else None)."""
+    if count <= num_points:
+        return None
+    return np.random.default_rng(seed).choice(count, num_points, replace=False)
+
+
+def fit_colours(colours: np.ndarray | None, count: int, num_points: int, seed: int) -> np.ndarray:
+    """The colours of `fit_submap`'s points: u8[count, 3] (or None) -> f32[M, 3] in [-1, 1]
+    (the images' scale), the same rows `fit_submap` keeps; 0 in padding and when None."""
+    out = np.zeros((num_points, 3), np.float32)
+    if colours is None:
+        return out
+    rows = _subsample_rows(count, num_points, seed)
+    picked = colours if rows is None else colours[rows]
+    out[: len(picked)] = (picked[:num_points].astype(np.float32) / 255.0 - 0.5) / 0.5
+    return out
 
 
 def submap_in_frame(points: np.ndarray, num_points: int, seed: int, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -235,10 +265,11 @@ class Positives(NamedTuple):
     patch_label: jax.Array  # i32[budget]: 0 = not in the query image (or occluded there)
     uv: jax.Array  # f32[budget, 2] true continuous projection in the query image
     num_kept: jax.Array  # i32[] points kept by IPR before the budget
+    colours: jax.Array  # f32[budget, 3] of the kept points (0 where the batch has none)
 
 
 def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, occluders=None, occluders_valid=None,
-                     *, image_hw, budget: int, stride: int, kernel_size: int = 9,
+                     colours=None, *, image_hw, budget: int, stride: int, kernel_size: int = 9,
                      depth_tolerance: float = 0.0) -> Positives:
     """One item: IPR with the submap's own pose (as the database is built), compaction, labels.
 
@@ -246,14 +277,16 @@ def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, oc
     there (IPR under the query's true pose, with `occluders`, f32[N, 3] in the frame of `points`,
     also in the depth buffer, and `depth_tolerance`: see `patch_labels`); otherwise class 0.
     """
-    centred, valid, mean, num_kept = visible_submap(points, points_valid, submap_pose, submap_K,
-                                                    image_hw=image_hw, budget=budget, kernel_size=kernel_size)
+    centred, valid, mean, num_kept, index = visible_submap(points, points_valid, submap_pose, submap_K,
+                                                           image_hw=image_hw, budget=budget, kernel_size=kernel_size)
+    kept_colours = jnp.zeros((budget, 3), jnp.float32) if colours is None else \
+        jnp.where(valid[:, None], colours[index], 0.0)
     pose = pose_gt.at[:3, 3].add(pose_gt[:3, :3] @ mean)
     if occluders is not None:
         occluders = jnp.where(occluders_valid[:, None], occluders - mean, 0.0)
     label, uv = patch_labels(centred, valid, pose, K, image_hw=image_hw, stride=stride, kernel_size=kernel_size,
                              occluders=occluders, occluders_valid=occluders_valid, depth_tolerance=depth_tolerance)
-    return Positives(centred, valid, pose, label, uv, num_kept)
+    return Positives(centred, valid, pose, label, uv, num_kept, kept_colours)
 
 
 def patch_labels(points, valid, pose, K, *, image_hw, stride: int, kernel_size: int = 9, occluders=None,
@@ -291,13 +324,14 @@ def visible_submap(points, points_valid, submap_pose, submap_K, *, image_hw, bud
 
     points: f32[M, 3], points_valid: bool[M], submap_pose: f32[4, 4] T_cw and submap_K f32[3, 3]
     of the submap's own image (same frame as points) -> (centred f32[budget, 3], valid
-    bool[budget], mean f32[3] (centred = points - mean), num_kept i32[] before the budget).
+    bool[budget], mean f32[3] (centred = points - mean), num_kept i32[] before the budget,
+    index i32[budget] of each kept point in the input, for its colour).
     The training positives and the localization database both go through this (paper 3.6).
     """
     keep = ipr.ipr_mask(points, submap_pose, submap_K, image_hw, kernel_size, valid=points_valid)
-    compact, valid, _ = ep2p.compact_points(points, keep, budget)
+    compact, valid, index = ep2p.compact_points(points, keep, budget)
     centred, mean = ep2p.centre_points(compact, valid)
-    return centred, valid, mean, jnp.sum(keep).astype(jnp.int32)
+    return centred, valid, mean, jnp.sum(keep).astype(jnp.int32), index
 
 
 def prepare_positives(batch, *, image_hw, budget: int, stride: int, depth_tolerance: float = 0.0) -> Positives:
@@ -307,4 +341,4 @@ def prepare_positives(batch, *, image_hw, budget: int, stride: int, depth_tolera
     fn = lambda a: prepare_positive(*a, image_hw=image_hw, budget=budget, stride=stride,  # noqa: E731
                                     depth_tolerance=depth_tolerance)
     return jax.lax.map(fn, (batch.points, batch.points_valid, batch.submap_pose, batch.submap_K,
-                            batch.pose_gt, batch.K, batch.query_points, batch.query_points_valid))
+                            batch.pose_gt, batch.K, batch.query_points, batch.query_points_valid, batch.colours))

@@ -19,6 +19,13 @@ ROTATION_TOLERANCE = 1e-4  # |R^T R - I| max entry; official files store float64
 POINTCLOUD_SUFFIXES = (".npy", ".bin")
 
 
+# Optional point colours live beside the official N x 3 files, which stay valid as they are:
+# <area>/pointcloud/<name>.{npy,bin} -> <area>/pointcloud_rgb/<name>.npy, u8[M, 3] (RGB, 0-255),
+# row i = colour of point i. Written by data_prep.synthetic (material colour) and prepare_2d3ds
+# (the S3DIS scan colours); KITTI has none.
+COLOUR_DIR = "pointcloud_rgb"
+
+
 class BenchmarkFormatError(ValueError):
     """A split file, image or submap does not follow the benchmark format."""
 
@@ -183,3 +190,26 @@ def load_submap(path: str | os.PathLike) -> np.ndarray:
             f"submap {path}: {int((~np.isfinite(points)).any(axis=1).sum())} points are not finite")
     return points.astype(np.float64, copy=False)
 
+
+
+def colour_path(pointcloud_path: str | os.PathLike) -> str:
+    """Where the colours of a submap file live (see COLOUR_DIR); the path need not exist."""
+    path = Path(pointcloud_path)
+    return os.fspath(path.parent.parent / COLOUR_DIR / (path.stem + ".npy"))
+
+
+def load_submap_colours(pointcloud_path: str | os.PathLike, num_points: int) -> np.ndarray | None:
+    """Colours u8[M, 3] of the submap at `pointcloud_path` (M = its num_points), or None when the
+    benchmark has none for it. A colour file that exists but does not fit is an error."""
+    path = colour_path(pointcloud_path)
+    if not os.path.isfile(path):
+        return None
+    try:
+        colours = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise BenchmarkFormatError(f"cannot read point colours {path}: {error}") from None
+    if colours.dtype != np.uint8 or colours.shape != (num_points, 3):
+        raise BenchmarkFormatError(
+            f"point colours {path}: expected uint8[{num_points}, 3] (one RGB row per point of "
+            f"{pointcloud_path}), got {colours.dtype}{list(colours.shape)}")
+    return colours

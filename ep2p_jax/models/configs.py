@@ -36,6 +36,7 @@ def full() -> ml_collections.ConfigDict:
     c.point.num_heads = 8  # FPT LightweightSelfAttentionLayer default
     c.point.first_kernel_size = 5  # FPT attn0p1 kernel
     c.point.coordinate_scale = 0.0  # ours: > 0 feeds centred coordinates / scale (metres) to the encoder; 0 = off
+    c.point.colour_features = False  # ours: point RGB as encoder input (needs <area>/pointcloud_rgb/); False = geometry only, the paper's input
     # voxels per level (5, 10, 20, 40, 80 cm): level 0 holds every point; the rest ~1.7-3.3x the
     # counts measured on a 8x6x3 m room scan of 24,576 points (18148, 9760, 3157, 856, 231;
     # benchmarks/model.py), i.e. room for ~150 m2 of visible surface. Static shapes make the
@@ -54,6 +55,9 @@ def full() -> ml_collections.ConfigDict:
     # one fixed synthetic batch (patch loss only, 90 steps): in-image patch accuracy 81 % at s = 10,
     # stuck near 20 % at s = 1 (the old default).
     c.heads.classifier_cosine_scale = 10.0
+    # ours, 0 = the paper's learned "not in image" class: > 0 = width of a separate, image-conditioned
+    # visibility logit (heads.PatchClassifier; DeepI2P trains such a head on its own)
+    c.heads.visibility_hidden = 0
     c.heads.pixel_hidden = 256  # two-layer pixel-MLP (paper 3.3); width ours
     c.heads.num_freqs = 6  # NeRF PE L = 6 (paper 3.3)
     c.heads.weight_hidden = 64  # ours

@@ -13,13 +13,16 @@ g = model.stride = 2D patch size, P = Ph * Pw = ceil(H/g) * ceil(W/g)):
   model.apply(params, image, method=EP2PLoc.encode_image) -> ImageEncoding
       image: f32[H, W, 3] in [-1, 1]  ->  patch_desc f32[P, D] (unit norm, row-major patch grid),
                                           global_desc f32[G] (unit norm, G_I)
-  model.apply(params, points, valid, method=EP2PLoc.encode_points) -> PointEncoding
-      points: f32[M, 3] centred (see `centre_points`), valid: bool[M]
+  model.apply(params, points, valid[, colours], method=EP2PLoc.encode_points) -> PointEncoding
+      points: f32[M, 3] centred (see `centre_points`), valid: bool[M], colours: f32[M, 3] in
+      [-1, 1] (used, and required, when config.point.colour_features)
           ->  point_desc f32[M, D] (unit norm; 0 at invalid points), global_desc f32[G] (G_P),
               point_valid bool[M] (valid and kept by the voxel budget), num_voxels i32[5],
               num_dropped_points i32[], num_dropped_voxels i32[4]
-  model.apply(params, point_desc, patch_desc, method=EP2PLoc.classify_patches)
-      f32[M, D], f32[P, D] -> logits f32[M, P + 1]; class 0 = not in image, class 1 + row*Pw + col
+  model.apply(params, point_desc, patch_desc[, image_global], method=EP2PLoc.classify_patches)
+      f32[M, D], f32[P, D] (, f32[G]) -> logits f32[M, P + 1]; class 0 = not in image, class
+      1 + row*Pw + col; with config.heads.visibility_hidden > 0 the image's global descriptor is
+      required and the logits are the factorised model's log-probabilities (heads.PatchClassifier)
   model.apply(params, patch_desc, r, method=EP2PLoc.pixel_features)
       f32[..., D], r f32[..., 2] in [-1, 1] (broadcasting) -> F_x f32[..., D] (unit norm)
   model.apply(params, point_desc, pixel_desc, method=EP2PLoc.pnp_weights)
@@ -94,7 +97,7 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
         voxel_size=p.voxel_size, layers=tuple(p.layers), planes=tuple(p.planes), init_dim=p.init_dim,
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
         out_dim=c.descriptor_dim, voxel_budgets=tuple(p.voxel_budgets),
-        coordinate_scale=p.get("coordinate_scale", 0.0))
+        coordinate_scale=p.get("coordinate_scale", 0.0), colour_features=p.get("colour_features", False))
 
 
 class EP2PLoc(nn.Module):
@@ -118,7 +121,8 @@ class EP2PLoc(nn.Module):
         vlad_init = dict(assign_scale=c.vlad.assign_scale, centre_scale=c.vlad.centre_scale)
         self.image_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
         self.point_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
-        self.classifier = heads.PatchClassifier(tuple(c.heads.classifier_hidden), c.heads.classifier_cosine_scale)
+        self.classifier = heads.PatchClassifier(tuple(c.heads.classifier_hidden), c.heads.classifier_cosine_scale,
+                                                c.heads.get("visibility_hidden", 0))
         self.pixel_mlp = heads.PixelMLP(c.heads.pixel_hidden, c.descriptor_dim, c.heads.num_freqs)
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
 
@@ -135,14 +139,15 @@ class EP2PLoc(nn.Module):
         patch_desc = self.image_encoder(image)
         return ImageEncoding(patch_desc, self.image_vlad(patch_desc, jnp.ones(patch_desc.shape[:1], bool)))
 
-    def encode_points(self, points: jax.Array, valid: jax.Array) -> PointEncoding:
-        point_desc, aux = self.point_encoder(points, valid)
+    def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None) -> PointEncoding:
+        point_desc, aux = self.point_encoder(points, valid, colours if self.config.point.get("colour_features") else None)
         global_desc = self.point_vlad(point_desc, aux["point_valid"])
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
                              aux["num_dropped_points"], aux["num_dropped_voxels"])
 
-    def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array) -> jax.Array:
-        return self.classifier(point_desc, patch_desc)
+    def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array,
+                         image_global: jax.Array | None = None) -> jax.Array:
+        return self.classifier(point_desc, patch_desc, context=image_global)
 
     def pixel_features(self, patch_desc: jax.Array, r: jax.Array) -> jax.Array:
         return self.pixel_mlp(patch_desc, r)
@@ -154,8 +159,8 @@ class EP2PLoc(nn.Module):
         """Touches every submodule (used by init): returns (ImageEncoding, PointEncoding, logits,
         pixel features at the patch centres f[P, D], weights f[M, 2] for the first patch)."""
         image_enc = self.encode_image(image)
-        point_enc = self.encode_points(points, valid)
-        logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc)
+        point_enc = self.encode_points(points, valid, jnp.zeros_like(points))
+        logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc)
         pixel_desc = self.pixel_features(image_enc.patch_desc, jnp.zeros(image_enc.patch_desc.shape[:1] + (2,)))
         weights = self.pnp_weights(point_enc.point_desc, jnp.broadcast_to(pixel_desc[0], point_enc.point_desc.shape))
         return image_enc, point_enc, logits, pixel_desc, weights

@@ -71,17 +71,35 @@ class PatchClassifier(nn.Module):
 
     hidden: Sequence[int] = (64,)
     cosine_scale: float = 0.0
+    # ours, 0 = off (the paper's learned "not in image" patch): > 0 replaces class 0 by a separate
+    # visibility logit v = MLP_h([point, image context]) of this hidden width, conditioned on the
+    # image (its global descriptor), and returns log-probabilities of the factorised model
+    # p(0) = 1 - sigmoid(v), p(c) = sigmoid(v) softmax(patch logits)_c (DeepI2P's separate
+    # in-frustum head); every consumer of the logits (argmax, softmax, the CE) stays as it is.
+    visibility_hidden: int = 0
 
     @nn.compact
-    def __call__(self, points: jax.Array, patches: jax.Array, naive: bool = False) -> jax.Array:
+    def __call__(self, points: jax.Array, patches: jax.Array, naive: bool = False,
+                 context: jax.Array | None = None) -> jax.Array:
         dim = patches.shape[-1]
-        null_patch = self.param("not_in_image", nn.initializers.normal(1.0 / jnp.sqrt(dim)), (1, dim))
-        patches = jnp.concatenate([null_patch, patches], axis=0)
-        mlp = self._mlp(points, patches, naive)
-        if self.cosine_scale <= 0:
-            return mlp
-        log_scale = self.param("cosine_log_scale", nn.initializers.constant(jnp.log(self.cosine_scale)), ())
-        return mlp + jnp.exp(log_scale) * (points @ patches.T)
+        if self.visibility_hidden <= 0:
+            null_patch = self.param("not_in_image", nn.initializers.normal(1.0 / jnp.sqrt(dim)), (1, dim))
+            patches = jnp.concatenate([null_patch, patches], axis=0)
+        logits = self._mlp(points, patches, naive)
+        if self.cosine_scale > 0:
+            log_scale = self.param("cosine_log_scale", nn.initializers.constant(jnp.log(self.cosine_scale)), ())
+            logits = logits + jnp.exp(log_scale) * (points @ patches.T)
+        if self.visibility_hidden <= 0:
+            return logits
+        if context is None:
+            raise ValueError("the visibility head (model.heads.visibility_hidden > 0) needs the image's global "
+                             "descriptor as context")
+        context = jnp.broadcast_to(context, points.shape[:-1] + context.shape[-1:])
+        hidden = nn.relu(nn.Dense(self.visibility_hidden, name="visibility_hidden")(
+            jnp.concatenate([points, context], axis=-1)))
+        visibility = nn.Dense(1, name="visibility_out")(hidden)[..., 0]
+        return jnp.concatenate([jax.nn.log_sigmoid(-visibility)[..., None],
+                                jax.nn.log_sigmoid(visibility)[..., None] + jax.nn.log_softmax(logits, axis=-1)], -1)
 
     def _mlp(self, points: jax.Array, patches: jax.Array, naive: bool) -> jax.Array:
         dim = patches.shape[-1]
