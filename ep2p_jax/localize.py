@@ -307,8 +307,8 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
 # ---------------------------------------------------------------------------- from a workdir
 
 
-def restore_params(workdir: str, config: ml_collections.ConfigDict):
-    """(params, step) of the latest checkpoint in workdir (no optimizer state is compiled)."""
+def restore_params(workdir: str, config: ml_collections.ConfigDict, step: int | None = None):
+    """(params, step) of the latest checkpoint in workdir, or of `step` (no optimizer state is compiled)."""
     from ep2p_jax import train  # the checkpoint layout is the trainer's
 
     manager = train.checkpoint_manager(workdir, config)
@@ -316,7 +316,7 @@ def restore_params(workdir: str, config: ml_collections.ConfigDict):
         raise FileNotFoundError(f"no checkpoint in {os.path.join(workdir, 'checkpoints')}: train first with "
                                 f"`python -m ep2p_jax.train CONFIG --workdir {workdir}`")
     abstract = jax.eval_shape(lambda rng: train.create_state(config, rng)[2], jax.random.PRNGKey(0))
-    state, step = train.restore_latest(manager, abstract)
+    state, step = train.restore_latest(manager, abstract, step)
     return state["params"], step
 
 

@@ -265,9 +265,11 @@ def checkpoint_manager(workdir: str, config: ml_collections.ConfigDict) -> ocp.C
     return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, "checkpoints")), options=options)
 
 
-def restore_latest(manager: ocp.CheckpointManager, state: dict) -> tuple[dict, int]:
-    """(state, step) from the latest checkpoint, or the given state and 0."""
-    step = manager.latest_step()
+def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None = None) -> tuple[dict, int]:
+    """(state, step) from the latest checkpoint (or the given step's), or the given state and 0."""
+    if step is not None and step not in manager.all_steps():
+        raise FileNotFoundError(f"no checkpoint of step {step} in {manager.directory} (kept: {sorted(manager.all_steps())})")
+    step = manager.latest_step() if step is None else step
     if step is None:
         return state, 0
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
