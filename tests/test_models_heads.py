@@ -162,3 +162,23 @@ def test_visibility_head_gives_the_factorised_distribution():
     assert np.abs(other[:, 0] - out[:, 0]).max() > 1e-4
     with pytest.raises(ValueError, match="needs the image's global descriptor"):
         module.apply(params, points, patches)
+
+
+def test_cross_attention_lets_points_see_the_image():
+    """cross_attention_heads > 0: the logits of a point depend on all patches (not only through its
+    own dot products): changing one patch changes every point's logit for every other patch; off,
+    a patch change leaves the other patches' logits alone. Points stay unit vectors inside."""
+    rng = np.random.default_rng(8)
+    points = rng.normal(size=(7, 8)).astype(np.float32)
+    patches = rng.normal(size=(5, 8)).astype(np.float32)
+    changed = patches.copy()
+    changed[0] += 1.0
+    for heads_count, depends in ((0, False), (2, True)):
+        module = heads.PatchClassifier((8,), cosine_scale=10.0, cross_attention_heads=heads_count)
+        params = module.init(jax.random.key(1), points, patches)
+        assert ("cross_attention" in params["params"]) == depends
+        before = np.asarray(module.apply(params, points, patches))
+        after = np.asarray(module.apply(params, points, changed))
+        others = slice(2, None)  # classes of patches 1.. (class 0 = not in image, class 1 = patch 0)
+        moved = np.abs(after[:, others] - before[:, others]).max()
+        assert (moved > 1e-4) == depends, moved

@@ -58,6 +58,9 @@ def full() -> ml_collections.ConfigDict:
     # ours, 0 = the paper's learned "not in image" class: > 0 = width of a separate, image-conditioned
     # visibility logit (heads.PatchClassifier; DeepI2P trains such a head on its own)
     c.heads.visibility_hidden = 0
+    # ours, 0 = off: heads of a cross-attention layer from points to patch descriptors before the
+    # classifier (heads.PatchClassifier; the paper's points never see the image)
+    c.heads.cross_attention_heads = 0
     c.heads.pixel_hidden = 256  # two-layer pixel-MLP (paper 3.3); width ours
     c.heads.num_freqs = 6  # NeRF PE L = 6 (paper 3.3)
     c.heads.weight_hidden = 64  # ours

@@ -122,7 +122,8 @@ class EP2PLoc(nn.Module):
         self.image_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
         self.point_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
         self.classifier = heads.PatchClassifier(tuple(c.heads.classifier_hidden), c.heads.classifier_cosine_scale,
-                                                c.heads.get("visibility_hidden", 0))
+                                                c.heads.get("visibility_hidden", 0),
+                                                c.heads.get("cross_attention_heads", 0))
         self.pixel_mlp = heads.PixelMLP(c.heads.pixel_hidden, c.descriptor_dim, c.heads.num_freqs)
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
 

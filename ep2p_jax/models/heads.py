@@ -77,11 +77,19 @@ class PatchClassifier(nn.Module):
     # p(0) = 1 - sigmoid(v), p(c) = sigmoid(v) softmax(patch logits)_c (DeepI2P's separate
     # in-frustum head); every consumer of the logits (argmax, softmax, the CE) stays as it is.
     visibility_hidden: int = 0
+    # ours, 0 = off: heads of one cross-attention layer in which every point attends to the image's
+    # patch descriptors before it is compared with them (the point side sees the image, as in
+    # DeepI2P / CorrI2P / CoFiI2P); pre-norm, residual, the result re-normalised to unit length
+    cross_attention_heads: int = 0
 
     @nn.compact
     def __call__(self, points: jax.Array, patches: jax.Array, naive: bool = False,
                  context: jax.Array | None = None) -> jax.Array:
         dim = patches.shape[-1]
+        if self.cross_attention_heads > 0:
+            attended = nn.MultiHeadDotProductAttention(num_heads=self.cross_attention_heads, name="cross_attention")(
+                nn.LayerNorm(name="cross_norm")(points), patches)
+            points = l2_normalize(points + attended)
         if self.visibility_hidden <= 0:
             null_patch = self.param("not_in_image", nn.initializers.normal(1.0 / jnp.sqrt(dim)), (1, dim))
             patches = jnp.concatenate([null_patch, patches], axis=0)
