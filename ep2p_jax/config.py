@@ -144,6 +144,12 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # time only the test areas' files are used (database = _train, queries = _test)
     config.data.train_splits = ("train",)
     config.data.prefetch = 2  # batches loaded ahead by a background thread
+    # Augmentation (ours; 0 = off, the paper gives none): each training item's submap and poses move
+    # by a rotation about gravity (up to this many degrees) and a shift (this std per axis, metres),
+    # labels unchanged; the query image's colours get a per-channel gain in [1 - a, 1 + a].
+    config.data.augment_yaw_deg = 0.0
+    config.data.augment_shift_m = 0.0
+    config.data.augment_colour = 0.0
 
     config.model = model_configs.get_config(model_name)
 

@@ -7,6 +7,7 @@ DIR/loss_curves.png; resumes automatically from the latest checkpoint in DIR.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -407,6 +408,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         config.data.root, config.data.split_dir, train_areas, tuple(config.model.image_hw),
         config.model.num_points, config.data.visible_distance, config.data.positive_min_coverage, config.seed,
         splits=tuple(config.data.train_splits))
+    data = dataclasses.replace(data, augment=batching.Augmentation(
+        config.data.augment_yaw_deg, config.data.augment_shift_m, config.data.augment_colour))
     if config.model.point.colour_features and not data.has_colours:
         raise FileNotFoundError(
             f"model.point.colour_features is on but the benchmark in {config.data.root} has no point colours "

@@ -194,3 +194,30 @@ def test_colours_follow_their_points_through_fitting_ipr_and_compaction(training
         residual = np.asarray(out.colours[item])[kept] - 0.05 * np.asarray(out.points[item])[kept]
         np.testing.assert_allclose(residual, np.broadcast_to(residual.mean(0), residual.shape), atol=1e-5)
         assert (np.asarray(out.colours[item])[~kept] == 0).all()
+
+
+def test_augmentation_moves_points_and_poses_but_not_the_labels(training_set):
+    """A rotation about gravity and a shift of each item, with both poses moved consistently, leave
+    the IPR-kept set and every label unchanged (projections are invariant) while the points move;
+    the same step seed gives the same batch; the colour gain stays in the image range."""
+    import dataclasses
+
+    queries, positives = batching.batch_indices(training_set, 0, 6, 2)
+    plain = batching.load_batch(training_set, queries, positives)
+    augmented_set = dataclasses.replace(training_set, augment=batching.Augmentation(180.0, 0.5, 0.2))
+    augmented = batching.load_batch(augmented_set, queries, positives, step_seed=(0, 6))
+    again = batching.load_batch(augmented_set, queries, positives, step_seed=(0, 6))
+    np.testing.assert_array_equal(augmented.points, again.points)
+    assert np.abs(augmented.points - plain.points)[plain.points_valid].max() > 0.1
+    assert np.abs(augmented.image).max() <= 1.0 and np.abs(augmented.image - plain.image).max() > 0.01
+    prepare = jax.jit(lambda b: batching.prepare_positives(b, image_hw=IMAGE_HW, budget=512, stride=16,
+                                                           depth_tolerance=0.03))
+    a, b = (prepare(batching.Batch(*(jnp.asarray(f) for f in x))) for x in (plain, augmented))
+    # float32 rounding may flip a point that sits exactly on a pixel or depth boundary: allow 0.2 %
+    # (an augmentation that moved the points but not the poses changes most labels)
+    assert np.mean(np.asarray(a.valid) != np.asarray(b.valid)) <= 2e-3
+    same = np.asarray(a.valid) & np.asarray(b.valid)
+    assert np.mean(np.asarray(a.patch_label)[same] != np.asarray(b.patch_label)[same]) <= 2e-3
+    assert np.median(np.abs(np.asarray(a.uv) - np.asarray(b.uv))[same]) < 1e-3
+    with pytest.raises(ValueError, match="augmentation needs"):
+        batching.Augmentation(yaw_deg=-1.0)
