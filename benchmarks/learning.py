@@ -11,7 +11,8 @@ checkpoint and scores every test query against the database submap covering most
 labels as in training (`evaluate.pair_accuracies`): the visibility AUC of p(in image), the best
 and top-5 patches of in-image points with their chance levels, and the patch accuracy against
 the always-"not in image" answer. --recall also runs the full evaluation (retrieval, pixels,
-PnP) of the latest checkpoint for the localization recall. Prints a table, writes JSON.
+PnP) of the latest checkpoint for the localization recall; --colour_baseline scores a no-learning
+nearest-mean-colour patch on the same pairs. Prints a table, writes JSON.
 """
 
 from __future__ import annotations
@@ -52,6 +53,69 @@ def probe(config, workdir: str, step: int | None) -> dict:
     return {"step": step, **pairs, "pair_patch_chance_in_image": chance}
 
 
+def colour_baseline(config, workdir: str, step: int | None = None) -> dict:
+    """No learning: each in-image point of the same held-out pairs goes to the patch whose mean colour
+    is nearest to its own (chromaticity, L1; the map stores unlit material colours, the image lit
+    ones). What local colour alone gives, next to the networks' top-1 / top-5."""
+    import jax
+
+    from ep2p_jax import database as database_lib
+    from ep2p_jax import evaluate, ipr, train
+    from ep2p_jax import localize as localize_lib
+    from ep2p_jax.data import batching, benchmark
+    from ep2p_jax.models.ep2p import EP2PLoc
+
+    _, test_areas = train.resolve_areas(config)
+    if len(test_areas) != 1:
+        raise ValueError("the colour baseline handles one test area")
+    params, step = localize_lib.restore_params(workdir, config, step)
+    db = database_lib.build_database(config, params, test_areas[0], checkpoint_step=step, progress=False)
+    root, split_dir, image_hw = config.data.root, config.data.split_dir, tuple(config.model.image_hw)
+    queries = benchmark.read_split(root, split_dir, test_areas[0], "test")
+    Ks = np.stack([benchmark.load_image(entry.image_path, image_hw, entry.K)[1] for entry in queries])
+    coverage = evaluate.view_coverage(db, np.stack([entry.pose_cw for entry in queries]), Ks, config)
+    model = EP2PLoc(config.model)
+    label_fn, g = evaluate._label_fn(config, model.stride), model.stride
+    kept_index = jax.jit(lambda points, valid, pose, K: batching.visible_submap(
+        points, valid, pose, K, image_hw=image_hw, budget=config.model.point_budget,
+        kernel_size=database_lib.IPR_KERNEL_SIZE)[4])
+
+    def chroma(rgb):  # rgb in [-1, 1]
+        rgb = (rgb + 1.0) / 2.0
+        return rgb / (rgb.sum(-1, keepdims=True) + 1e-3)
+
+    top1 = top5 = counted = 0
+    for index, entry in enumerate(queries):
+        best = int(np.argmax(coverage[index]))
+        if coverage[index, best] < config.data.positive_min_coverage:
+            continue
+        raw = benchmark.load_submap(db.pointcloud_paths[best])
+        colours = benchmark.load_submap_colours(db.pointcloud_paths[best], len(raw))
+        if colours is None:
+            raise ValueError(f"{db.pointcloud_paths[best]} has no colours: the baseline needs a coloured benchmark")
+        points, valid, centre = batching.fit_submap(raw, config.model.num_points, best)
+        fitted = batching.fit_colours(colours, len(raw), config.model.num_points, best)
+        pose = np.array(db.pose_cw[best], np.float64)
+        pose[:3, 3] += pose[:3, :3] @ centre
+        point_colours = fitted[np.asarray(kept_index(points, valid, pose.astype(np.float32), db.K[best]))]
+        pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
+        own, own_valid = batching.submap_in_frame(benchmark.load_submap(entry.pointcloud_path), config.model.num_points,
+                                                  0, db.centroid[best])
+        label, _ = jax.device_get(label_fn(db.points[best][None], db.valid[best][None],
+                                           evaluate._local_pose(entry.pose_cw, db.centroid[best]).astype(np.float32),
+                                           K.astype(np.float32), own, own_valid))
+        inside = db.valid[best] & (label[0] > 0)
+        h, w = image_hw
+        patch_mean = pixels[: h // g * g, : w // g * g].reshape(h // g, g, w // g, g, 3).mean((1, 3)).reshape(-1, 3)
+        distance = np.abs(chroma(point_colours[inside])[:, None] - chroma(patch_mean)[None]).sum(-1)
+        ranked = np.argsort(distance, axis=1, kind="stable")[:, :5] + 1
+        top1 += int(np.sum(ranked[:, 0] == label[0][inside]))
+        top5 += int(np.sum((ranked == label[0][inside][:, None]).any(1)))
+        counted += int(inside.sum())
+    return {"colour_baseline_top1_in_image": 100.0 * top1 / max(counted, 1),
+            "colour_baseline_top5_in_image": 100.0 * top5 / max(counted, 1), "colour_baseline_points": counted}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("config")
@@ -59,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None, help="train to this many steps first")
     parser.add_argument("--at", default="", help="checkpoint steps to probe, comma-separated (default: latest)")
     parser.add_argument("--recall", action="store_true", help="also run the full evaluation of the latest checkpoint")
+    parser.add_argument("--colour_baseline", action="store_true",
+                        help="also score the no-learning nearest-mean-colour patch on the same pairs")
     parser.add_argument("--out", default=None, help="JSON path (default: benchmarks/results/learning_<workdir name>.json)")
     args, overrides = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
 
@@ -85,6 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     result = {"workdir": os.path.abspath(args.workdir), "train_s": train_s, "rows": rows,
               "config": json.loads(config_lib.to_json(config)), "machine": platform.machine(),
               "cpu_count": os.cpu_count(), "commit": _commit()}
+    if args.colour_baseline:
+        result.update(colour_baseline(config, args.workdir))
+        print(f"no learning, nearest patch by mean colour: top-1 {result['colour_baseline_top1_in_image']:.2f} %, "
+              f"top-5 {result['colour_baseline_top5_in_image']:.2f} % of {result['colour_baseline_points']} in-image points")
     if args.recall:
         from ep2p_jax import evaluate
 
