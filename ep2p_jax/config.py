@@ -88,6 +88,38 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
     return config
 
 
+def validate(config: ml_collections.ConfigDict) -> None:
+    """Fail before any compile on values that would crash later or silently mean something else;
+    the message names the key and what it accepts (issue #17, item 3: the values checked here)."""
+    from ep2p_jax import losses  # the loss names live with the loss
+
+    def need(ok: bool, key: str, expected: str) -> None:
+        if not ok:
+            value = config
+            for part in key.split("."):
+                value = value[part]
+            raise ValueError(f"config.{key} = {value!r}: expected {expected}")
+
+    train, loss, data = config.train, config.loss, config.data
+    for key in ("num_steps", "checkpoint_every", "log_every", "keep_checkpoints", "batch_size"):
+        need(int(train[key]) >= 1, f"train.{key}", "an integer >= 1")
+    need(train.learning_rate > 0, "train.learning_rate", "> 0")
+    need(int(config.eval.top_k) >= 1, "eval.top_k", "an integer >= 1 (retrieved submaps)")
+    need(config.model.point.coordinate_scale >= 0, "model.point.coordinate_scale", ">= 0 metres (0 = off)")
+    need(loss.patch_loss in losses.PATCH_LOSSES, "loss.patch_loss", f"one of {losses.PATCH_LOSSES}")
+    need(loss.visibility_weight >= 0, "loss.visibility_weight", ">= 0")
+    for key in ("pixel_start_step", "kl_start_step"):
+        need(int(loss[key]) >= 0, f"loss.{key}", "a step >= 0 (0 = from the start)")
+    need(0 <= data.augment_yaw_deg <= 180, "data.augment_yaw_deg", "degrees in [0, 180]")
+    need(data.augment_shift_m >= 0, "data.augment_shift_m", ">= 0 metres")
+    need(0 <= data.augment_colour < 1, "data.augment_colour", "a gain spread in [0, 1)")
+    for key in ("visibility_hidden", "cross_attention_heads"):
+        need(int(config.model.heads[key]) >= 0, f"model.heads.{key}", "an integer >= 0 (0 = off)")
+    heads_count = int(config.model.heads.cross_attention_heads)
+    need(heads_count == 0 or config.model.descriptor_dim % heads_count == 0, "model.heads.cross_attention_heads",
+         f"a divisor of model.descriptor_dim ({config.model.descriptor_dim})")
+
+
 def to_json(config: ml_collections.ConfigDict) -> str:
     return json.dumps(config.to_dict(), indent=2, sort_keys=True, default=str)
 

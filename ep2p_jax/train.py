@@ -392,6 +392,7 @@ def _check_finite(metrics: dict, step: int, skipped_in_a_row: int = 0) -> None:
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True) -> dict:
     """Train to config.train.num_steps in `workdir` (resuming), return the last logged metrics."""
+    config_lib.validate(config)
     maybe_initialize_distributed()
     os.makedirs(workdir, exist_ok=True)
     ensure_benchmark(config)
@@ -485,7 +486,9 @@ def main(argv: list[str] | None = None) -> int:
     workdir = args.workdir or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
     try:
         last = train(config, workdir)
-    except NonFiniteLossError as error:
+    except (NonFiniteLossError, ValueError) as error:  # a bad config value: one line, no traceback
+        if os.environ.get("EP2P_JAX_TRACEBACK") == "1":  # the full traceback when asked for
+            raise
         print(f"error: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

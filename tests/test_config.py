@@ -59,3 +59,30 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     (tmp_path / "bad.py").write_text("x = 1\n")
     with pytest.raises(AttributeError, match="defines no get_config"):
         config_lib.load_config_file(tmp_path / "bad.py")
+
+
+@pytest.mark.parametrize("override, key", [
+    ("train.checkpoint_every=0", "train.checkpoint_every"), ("train.log_every=0", "train.log_every"),
+    ("train.keep_checkpoints=0", "train.keep_checkpoints"), ("eval.top_k=0", "eval.top_k"),
+    ("model.point.coordinate_scale=-1.0", "model.point.coordinate_scale"),
+    ("loss.patch_loss=focal", "loss.patch_loss"), ("loss.kl_start_step=-3", "loss.kl_start_step"),
+    ("data.augment_yaw_deg=200.0", "data.augment_yaw_deg"), ("model.heads.cross_attention_heads=3",
+                                                              "model.heads.cross_attention_heads")])
+def test_validate_names_the_bad_key(override, key):
+    config = config_lib.apply_overrides(load("tiny"), [override])
+    with pytest.raises(ValueError, match=f"config.{key} = "):
+        config_lib.validate(config)
+
+
+def test_validate_accepts_every_shipped_config():
+    for name in ("tiny", "synthetic", "fold1", "fold2", "fold3", "kitti"):
+        config_lib.validate(load(name))
+
+
+def test_train_command_reports_a_bad_value_in_one_line_before_anything(tmp_path, capsys):
+    workdir = tmp_path / "run"
+    code = train.main([os.path.join(REPO, "experiments", "tiny.py"), "--workdir", str(workdir),
+                       "--config.train.log_every=0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and err == ["error: config.train.log_every = 0: expected an integer >= 1"]
+    assert not workdir.exists()  # nothing written
