@@ -311,7 +311,10 @@ def restore_params(workdir: str, config: ml_collections.ConfigDict, step: int | 
     """(params, step) of the latest checkpoint in workdir, or of `step` (no optimizer state is compiled)."""
     from ep2p_jax import train  # the checkpoint layout is the trainer's
 
-    manager = train.checkpoint_manager(workdir, config)
+    if not os.path.isdir(os.path.join(workdir, "checkpoints")):  # read-only: never create the folder
+        raise FileNotFoundError(f"no checkpoint in {os.path.join(workdir, 'checkpoints')}: train first with "
+                                f"`python -m ep2p_jax.train CONFIG --workdir {workdir}`")
+    manager = train.checkpoint_manager(workdir, config, create=False)
     if manager.latest_step() is None:
         raise FileNotFoundError(f"no checkpoint in {os.path.join(workdir, 'checkpoints')}: train first with "
                                 f"`python -m ep2p_jax.train CONFIG --workdir {workdir}`")

@@ -261,8 +261,9 @@ def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
 # ---------------------------------------------------------------------------- checkpoints, logs
 
 
-def checkpoint_manager(workdir: str, config: ml_collections.ConfigDict) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=True)
+def checkpoint_manager(workdir: str, config: ml_collections.ConfigDict, create: bool = True) -> ocp.CheckpointManager:
+    """The workdir's orbax manager; create=False for read-only commands (nothing is made on disk)."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=create)
     return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, "checkpoints")), options=options)
 
 

@@ -86,3 +86,12 @@ def test_train_command_reports_a_bad_value_in_one_line_before_anything(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err == ["error: config.train.log_every = 0: expected an integer >= 1"]
     assert not workdir.exists()  # nothing written
+
+
+def test_restoring_from_a_mistyped_workdir_creates_nothing(tmp_path):
+    from ep2p_jax import localize
+
+    missing = tmp_path / "typo"
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        localize.restore_params(str(missing), load("tiny"))
+    assert not missing.exists()
