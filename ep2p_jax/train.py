@@ -10,7 +10,9 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from typing import Any
 
@@ -452,6 +454,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             bar.update(1)
             if done % config.train.checkpoint_every == 0 or done == num_steps:
                 manager.save(done, args=ocp.args.StandardSave(state))
+            if _TERMINATE.is_set():
+                raise _Terminated("SIGTERM")
     except KeyboardInterrupt:
         completed = int(jax.device_get(state["step"]))
         if manager.latest_step() != completed:
@@ -480,7 +484,22 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     return args, rest
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (what schedulers send) handled like Ctrl-C: checkpoint, then exit 143."""
+
+
+# Set by SIGTERM; the loop stops at the next step boundary (raising inside a step could catch the
+# state between its donation and the new one, leaving nothing to save).
+_TERMINATE = threading.Event()
+
+
+def _request_termination(signum, frame):
+    _TERMINATE.set()
+
+
 def main(argv: list[str] | None = None) -> int:
+    _TERMINATE.clear()
+    signal.signal(signal.SIGTERM, _request_termination)
     args, overrides = parse_args(sys.argv[1:] if argv is None else argv)
     compile_cache.enable_persistent_cache()
     config = config_lib.apply_overrides(config_lib.load_config_file(args.config), overrides)
@@ -492,6 +511,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except _Terminated:
+        return 143
     except KeyboardInterrupt:
         return 130
     print(json.dumps({"workdir": workdir, **last}, indent=2))

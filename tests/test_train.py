@@ -156,3 +156,24 @@ def test_running_median_of_the_loss_plot():
     values = np.array([1.0, 5.0, 2.0, 8.0, np.nan])
     np.testing.assert_allclose(train._running_median(values, 2), [1.0, 3.0, 3.5, 5.0, 8.0])
     np.testing.assert_allclose(train._running_median(values, 1), values)  # an all-NaN window is NaN
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_143(tiny_benchmark, reference_run, tmp_path):
+    """Schedulers stop jobs with SIGTERM: handled like Ctrl-C (the steps done are checkpointed)."""
+    run_dir = tmp_path / "terminated"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")  # inherits the session's compilation cache
+    command = [sys.executable, "-m", "ep2p_jax.train", os.path.join(REPO, "experiments", "tiny.py"),
+               "--workdir", str(run_dir), f"--config.data.root={tiny_benchmark}", "--config.data.synthetic_preset=",
+               "--config.train.num_steps=100000", "--config.train.num_devices=1", "--config.train.checkpoint_every=50000"]
+    log = open(tmp_path / "run.log", "wb")
+    process = subprocess.Popen(command, env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.time() + 400
+    while len(train.read_metrics(str(run_dir))) < 3 and process.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGTERM)
+    code = process.wait(timeout=120)
+    log.close()
+    output = (tmp_path / "run.log").read_text()
+    assert code == 143, output[-2000:]
+    saved = [int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()]
+    assert saved and max(saved) >= 3 and "interrupted: saved a checkpoint" in output
