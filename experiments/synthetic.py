@@ -11,8 +11,9 @@ data present (600 steps of batch 4 in ~14-18 min, 1.2-1.7 s per step, then 70 he
 at ~85 ms), plus 3-6 minutes of generation the first time, ~6 GB of memory. Expected result
 today: only partly trained — held-out global recall@1 / @25 about 24 / 91 %, but the patch
 classifier stays at the always-"not in image" baseline (the best patch of in-image points is
-right 3.5-5 % of the time against 1.6 % chance), so recall is 0 (issue #6 is blocked on this:
-README "Status").
+right 3.5-5 % of the time against 1.6 % chance), so recall is 0 (issue #15: README "Main job",
+docs/probes.md). With `--config.model.point.colour_features=True` (a benchmark generated since
+format 2 has the colours) the same run reaches 7-8 % on held-out pairs after 1,000-2,000 steps.
 The paper's ablations on the same run:
 
     python -m ep2p_jax.evaluate experiments/synthetic.py --workdir runs/synthetic --ablations
