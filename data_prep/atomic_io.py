@@ -1,6 +1,6 @@
 """Atomic file writers: every output is written under a temporary name and renamed into place.
 
-An interrupted run therefore never leaves a half-written file under a final name (DESIGN.md 2).
+An interrupted run therefore never leaves a half-written file under a final name (docs/design.md 2).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Shared benchmark preparation: view sampling, frustum submaps, voxel-grid downsampling, splits.
 
 Used by the synthetic generator and by the real 2D-3D-S / KITTI preparation; every rule here
-reproduces the official preprocessing as described in DESIGN.md section 4. NumPy only (no JAX),
+reproduces the official preprocessing as described in docs/design.md section 4. NumPy only (no JAX),
 so it runs in worker processes and on maps of tens of millions of points.
 """
 
@@ -61,7 +61,7 @@ def frustum_mask(uv: np.ndarray, z: np.ndarray, image_hw: tuple[int, int], max_d
     """bool[N]: 0 < z < max_depth and the nearest-integer pixel index lies inside the image.
 
     Pixel index = round half to even (np.rint), inside iff 0 <= index <= W-1 (H-1): the
-    convention of DESIGN.md section 2, shared with IPR and the patch labels.
+    convention of docs/design.md section 2, shared with IPR and the patch labels.
     """
     height, width = image_hw
     index = np.rint(uv)

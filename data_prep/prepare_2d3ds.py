@@ -1,5 +1,5 @@
 """Stanford 2D-3D-S (+ S3DIS clouds) -> benchmark format, reproducing the official preprocessing
-(DESIGN.md 4): per area, view sampling by angle (test 15 deg, train 30 deg), and per kept image
+(docs/design.md 4): per area, view sampling by angle (test 15 deg, train 30 deg), and per kept image
 a submap of the area cloud with 0 < z < 10 m inside the image (depth back-projection for the
 --use_depth areas), padded / voxel-grid downsampled to --pc_points.
 

@@ -1,4 +1,4 @@
-"""KITTI odometry -> benchmark format (DESIGN.md 4): camera-2 images every 2 m of travel, each
+"""KITTI odometry -> benchmark format (docs/design.md 4): camera-2 images every 2 m of travel, each
 with a submap of all LiDAR scans within 60 s, cut to the camera frustum (0 < z < 30 m).
 
     python -m data_prep.prepare_kitti --data_path RAW --save_path OUT

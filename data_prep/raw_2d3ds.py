@@ -1,5 +1,5 @@
 """Readers of the raw 2D-3D-S layout (`area_N/data/{rgb,pose,depth}`), the pose json convention,
-the area_5b alignment and depth back-projection (DESIGN.md section 4).
+the area_5b alignment and depth back-projection (docs/design.md section 4).
 
 Areas are numbered as in the official preprocessing: "1".."6", with area 5 = area_5a + area_5b
 (in that order). Pose json: camera->world rotation Rz(psi) Ry(theta) Rx(phi) diag(1, -1, -1)

@@ -1,5 +1,5 @@
 """Readers of the raw KITTI odometry layout: `sequences/XX/{image_K,velodyne,calib.txt,times.txt}`
-and `poses/XX.txt`, validated line by line, and the official pose conventions (DESIGN.md 4).
+and `poses/XX.txt`, validated line by line, and the official pose conventions (docs/design.md 4).
 
 World = LiDAR frame 0. Camera-k extrinsic (LiDAR -> camera k) = [I | P_k[:, 3] / P_k[0, 0]] Tr,
 as in the official preprocessing (all three rows divided by fx: its approximation, kept).

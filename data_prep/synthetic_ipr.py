@@ -30,7 +30,7 @@ def _pool(values: np.ndarray, kernel_size: int, combine, pad_value: float) -> np
 
 def ipr_mask_np(points: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
                 kernel_size: int = 9) -> np.ndarray:
-    """bool[M]: z > 0, pixel inside, and z <= maxpool(minpool(D)) at its pixel (DESIGN.md 3)."""
+    """bool[M]: z > 0, pixel inside, and z <= maxpool(minpool(D)) at its pixel (docs/design.md 3)."""
     height, width = image_hw
     uv, z = common.project_np(points, pose_cw, K)
     inside = common.frustum_mask(uv, z, image_hw, np.inf)

@@ -1,7 +1,7 @@
 """Ray-cast rendering of a synthetic Scene: world-anchored procedural textures, Lambertian
 shading with ambient light, camera-z depth, mild sensor noise.
 
-Rays go through pixel centres (pixel index i at coordinate u = i, DESIGN.md section 2), so the
+Rays go through pixel centres (pixel index i at coordinate u = i, docs/design.md section 2), so the
 depth image is exactly the surface z that a map point projecting to that pixel would have.
 """
 

@@ -149,20 +149,20 @@ def from_json(path: str | os.PathLike) -> ml_collections.ConfigDict:
 
 
 def base_config(model_name: str) -> ml_collections.ConfigDict:
-    """Keys every experiment has (DESIGN.md section 8), with the paper's training settings."""
+    """Keys every experiment has (docs/design.md section 8), with the paper's training settings."""
     from ep2p_jax.models import configs as model_configs  # models do not import config.py
 
     config = ml_collections.ConfigDict()
     config.seed = 0
 
     config.data = ml_collections.ConfigDict()
-    config.data.root = ""  # benchmark root (DESIGN.md section 4)
+    config.data.root = ""  # benchmark root (docs/design.md section 4)
     config.data.split_dir = "files"
     config.data.train_areas = ()  # () = the roles in <root>/benchmark.json
     config.data.test_areas = ()
     config.data.synthetic_preset = ""  # non-empty: generate this data_prep.synthetic preset if missing
     config.data.prepare_command = ""  # shown when a real benchmark is missing
-    config.data.visible_distance = 10.0  # metres; 2D-3D-S submaps (DESIGN.md section 4)
+    config.data.visible_distance = 10.0  # metres; 2D-3D-S submaps (docs/design.md section 4)
     # A training positive is a submap of the same area covering at least this share of the
     # query's view (the evaluation's retrieval criterion), so that "not in image" and occluded
     # points appear in training as they do in the database at test time.
@@ -222,7 +222,7 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.train.checkpoint_every = 200
     config.train.keep_checkpoints = 3
     config.train.log_every = 10
-    config.train.pnp_max_steps = 10  # EPro-PnP solves ~10 LM iterations (DESIGN.md section 6)
+    config.train.pnp_max_steps = 10  # EPro-PnP solves ~10 LM iterations (docs/design.md section 6)
 
     config.eval = ml_collections.ConfigDict()
     config.eval.top_k = 4  # retrieved submaps (paper section 3.6)
@@ -237,10 +237,10 @@ def stanford_2d3ds_config(split: str, train_areas: tuple, test_areas: tuple) -> 
     """A 2D-3D-S fold (split name as in files_<split>_30_15) with the paper's settings."""
     config = base_config("full")
     config.data.root = "dataset/2d-3d-s"  # --save_path of data_prep.prepare_2d3ds
-    config.data.split_dir = f"files_{split}_30_15"  # official fold layout (DESIGN.md section 4)
+    config.data.split_dir = f"files_{split}_30_15"  # official fold layout (docs/design.md section 4)
     config.data.train_areas = tuple(train_areas)  # areas named as the official preprocessing: 5 = 5a + 5b
     config.data.test_areas = tuple(test_areas)
-    config.data.visible_distance = 10.0  # 2D-3D-S submaps (DESIGN.md section 4)
+    config.data.visible_distance = 10.0  # 2D-3D-S submaps (docs/design.md section 4)
     config.data.prepare_command = (
         "python -m data_prep.prepare_2d3ds --data_path RAW --s3dis_path S3DIS --save_path dataset/2d-3d-s")
     config.loss.pixel_points = 1024  # per image; ours (the paper does not say)

@@ -1,5 +1,5 @@
 """`python -m ep2p_jax.evaluate CONFIG --workdir DIR [--ablations] [--config.KEY=VALUE ...]`:
-the paper's metrics on every test query, written to DIR/eval/ (DESIGN.md section 8).
+the paper's metrics on every test query, written to DIR/eval/ (docs/design.md section 8).
 
 A variant of the settings eval.{pnp, ipr, registration, top_k} other than the default writes to
 DIR/eval/<variant>/ (e.g. `epnp_ransac`, `no_ipr`, `registration`); DIR/eval/results.md puts
@@ -292,7 +292,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
 
 def summarise(rows: list[dict], areas, counts: np.ndarray, candidates: database_lib.Database,
               recall_at_k: dict) -> dict:
-    """results.json: exactly the keys of DESIGN.md section 8."""
+    """results.json: exactly the keys of docs/design.md section 8."""
     position = np.array([r["position_err_m"] for r in rows])
     rotation = np.array([r["rotation_err_deg"] for r in rows])
     per_area = {}

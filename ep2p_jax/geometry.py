@@ -1,6 +1,6 @@
 """Rigid-body geometry: SO(3)/SE(3) exp/log, pinhole projection and pose errors.
 
-Conventions (DESIGN.md section 2): poses are world->camera `T_cw` 4x4 matrices, OpenCV camera
+Conventions (docs/design.md section 2): poses are world->camera `T_cw` 4x4 matrices, OpenCV camera
 axes, pixels (u, v) = K [x/z, y/z, 1]; depth is camera z.
 """
 
@@ -204,7 +204,7 @@ def pose_errors(pose_pred: jax.Array, pose_gt: jax.Array) -> tuple[jax.Array, ja
     """Position error (metres, camera-centre distance) and rotation error (degrees, geodesic).
 
     Works on f[..., 4, 4] batches. A predicted pose containing NaN/inf (a failed query) gives
-    (inf, 180), the convention of DESIGN.md section 2.
+    (inf, 180), the convention of docs/design.md section 2.
     """
     pose_pred = jnp.asarray(pose_pred)
     pose_gt = jnp.asarray(pose_gt)

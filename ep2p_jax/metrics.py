@@ -1,6 +1,6 @@
 """The paper's evaluation metrics (section 4.2, 4.6) in plain NumPy, on per-query arrays.
 
-Failed queries carry (inf, 180) errors (DESIGN.md section 2); statistics keep them, so a mean
+Failed queries carry (inf, 180) errors (docs/design.md section 2); statistics keep them, so a mean
 over a set with a failure is inf (written as null in JSON, see `jsonable`).
 """
 
@@ -17,7 +17,7 @@ PIXEL_TOLERANCE_PX = 2.0  # pixel accuracy: predicted pixel within 2 px of the t
 
 
 def threshold_key(metres: float, degrees: float) -> str:
-    """(0.1, 1.0) -> '0.1m_1deg' (the results.json keys of DESIGN.md section 8)."""
+    """(0.1, 1.0) -> '0.1m_1deg' (the results.json keys of docs/design.md section 8)."""
     return f"{metres:g}m_{degrees:g}deg"
 
 

@@ -2,7 +2,7 @@
 from random weighted DLT subsets, and gradients by implicit differentiation (optimistix).
 
 The Monte-Carlo KL pose loss on the same cost lives in `pnp_kl.py`; its names are re-exported
-here (`monte_carlo_kl`, `KLTerms`) so the pinned interface of DESIGN.md section 3 holds.
+here (`monte_carlo_kl`, `KLTerms`) so the pinned interface of docs/design.md section 3 holds.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from ep2p_jax import pnp_problem as pp
 from ep2p_jax import small_linalg
 
 # EPro-PnP runs about 10 LM iterations; 20 leaves room for Huber's slower (IRLS) convergence
-# while capping the vmapped while-loop, which runs to its slowest element (DESIGN.md 6).
+# while capping the vmapped while-loop, which runs to its slowest element (docs/design.md 6).
 DEFAULT_MAX_STEPS = 20
 # 6-point subsets: P(all inliers) = 0.7^6 = 0.12 at 30% outliers, so 128 hypotheses leave a
 # chance of about 1e-7 that none is clean.
@@ -79,7 +79,7 @@ def _lm_step(prob: pp.Problem, linear_solve, state: _LMState) -> _LMState:
     gauss_newton, grad = pp.normal_equations(prob, state.rot, state.trans)
     diag = jnp.diagonal(gauss_newton)
     # Marquardt scaling by diag(H) makes the damping unit-free: it would otherwise mix metres
-    # and radians (DESIGN.md 6); the floor keeps zero-curvature directions solvable.
+    # and radians (docs/design.md 6); the floor keeps zero-curvature directions solvable.
     floor = 1e-9 * jnp.mean(diag) + jnp.finfo(diag.dtype).tiny
     damped = gauss_newton + jnp.diag(state.damping * (diag + floor))
     step = -linear_solve(damped, grad)

@@ -14,10 +14,10 @@ def get_config():
     config = config_lib.base_config("full")
     config.model.image_hw = (376, 1241)  # KITTI camera 2 (issue 5: the Swin pads to its windows)
     config.data.root = "dataset/kitti"  # --save_path of data_prep.prepare_kitti
-    config.data.split_dir = "files"  # official KITTI layout (DESIGN.md section 4)
+    config.data.split_dir = "files"  # official KITTI layout (docs/design.md section 4)
     config.data.train_areas = tuple(f"{s:02d}" for s in range(9))  # sequences 00-08
     config.data.test_areas = ("09", "10")
-    config.data.visible_distance = 30.0  # KITTI submaps (DESIGN.md section 4)
+    config.data.visible_distance = 30.0  # KITTI submaps (docs/design.md section 4)
     config.data.prepare_command = (
         "python -m data_prep.prepare_kitti --data_path KITTI/dataset --save_path dataset/kitti")
     config.loss.pixel_points = 1024  # ours

@@ -26,7 +26,7 @@ def get_config():
     config = config_lib.base_config("synthetic")
     config.data.root = "data/synthetic_default"
     config.data.synthetic_preset = "default"
-    config.data.visible_distance = 10.0  # indoor synthetic areas, like 2D-3D-S (DESIGN.md 4)
+    config.data.visible_distance = 10.0  # indoor synthetic areas, like 2D-3D-S (docs/design.md 4)
     # all 509 images of the 4 training areas, not only their 218 _train lines: the _test lines of
     # training areas are never queries or database, and from scratch the network needs every view
     config.data.train_splits = ("train", "test")

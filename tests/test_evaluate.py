@@ -1,5 +1,5 @@
 """Tiny end to end: trained workdir -> database -> localize -> evaluate -> DIR/eval outputs with
-exactly the results.json keys of DESIGN.md section 8; the registration variant side by side."""
+exactly the results.json keys of docs/design.md section 8; the registration variant side by side."""
 
 import csv
 import json

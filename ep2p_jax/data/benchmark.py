@@ -1,4 +1,4 @@
-"""Reader of the benchmark format (DESIGN.md section 4): split files, query images, submaps.
+"""Reader of the benchmark format (docs/design.md section 4): split files, query images, submaps.
 
 A split line is `img_path pc_path` + 16 numbers (T_cw row-major) + 9 numbers (K row-major).
 Every line is validated; errors name the file, the line number and what was wrong.

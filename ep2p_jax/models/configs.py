@@ -12,9 +12,9 @@ import ml_collections
 def full() -> ml_collections.ConfigDict:
     """The paper's model (section 3.1 + 4.3), for 2D-3D-S 1080x1080 images and 65,536-point submaps."""
     c = ml_collections.ConfigDict()
-    c.image_hw = (1080, 1080)  # 2D-3D-S image size (DESIGN.md section 4)
+    c.image_hw = (1080, 1080)  # 2D-3D-S image size (docs/design.md section 4)
     c.num_points = 65536  # submap size M (paper section 4.1)
-    c.point_budget = 24576  # IPR-kept points passed on (DESIGN.md 5; paper: 20.4K kept on average, table 3)
+    c.point_budget = 24576  # IPR-kept points passed on (docs/design.md 5; paper: 20.4K kept on average, table 3)
     c.descriptor_dim = 128  # patch/point/pixel descriptors (paper section 3.1)
     c.global_dim = 256  # G_I, G_P (paper section 3.1)
 
@@ -29,8 +29,8 @@ def full() -> ml_collections.ConfigDict:
 
     c.point = ml_collections.ConfigDict()
     c.point.voxel_size = 0.05  # metres; our choice: ~1.5x the ~3 cm spacing of 65,536 pts on a room view
-    c.point.layers = (2, 3, 4, 6, 2, 2, 2, 2)  # Fast Point Transformer LAYERS (DESIGN.md 5)
-    c.point.planes = (64, 128, 384, 640, 384, 384, 256, 128)  # FPT PLANES (DESIGN.md 5)
+    c.point.layers = (2, 3, 4, 6, 2, 2, 2, 2)  # Fast Point Transformer LAYERS (docs/design.md 5)
+    c.point.planes = (64, 128, 384, 640, 384, 384, 256, 128)  # FPT PLANES (docs/design.md 5)
     c.point.init_dim = 32  # FPT INIT_DIM
     c.point.enc_dim = 32  # FPT ENC_DIM (centroid position embedding)
     c.point.num_heads = 8  # FPT LightweightSelfAttentionLayer default

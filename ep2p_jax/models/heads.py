@@ -21,13 +21,13 @@ from ep2p_jax.models.point_transformer import l2_normalize
 def patch_coordinates(uv: jax.Array, image_hw: tuple[int, int], stride: int) -> tuple[jax.Array, jax.Array]:
     """Patch class and in-patch coordinate of continuous pixel positions.
 
-    uv: f[..., 2] (u right, v down; pixel centres at integers, DESIGN.md section 2);
+    uv: f[..., 2] (u right, v down; pixel centres at integers, docs/design.md section 2);
     image_hw, stride static. Returns (patch_class: i32[...], 0 = not in image, else
     1 + row * Pw + col; r: f[..., 2] in [-1, 1], (x, y) order like uv).
     """
     h, w = image_hw
     grid_w = -(-w // stride)
-    index = jnp.round(uv).astype(jnp.int32)  # round half to even, as DESIGN.md section 2
+    index = jnp.round(uv).astype(jnp.int32)  # round half to even, as docs/design.md section 2
     inside = (index[..., 0] >= 0) & (index[..., 0] <= w - 1) & (index[..., 1] >= 0) & (index[..., 1] <= h - 1)
     cell = index // stride
     patch_class = jnp.where(inside, 1 + cell[..., 1] * grid_w + cell[..., 0], 0)

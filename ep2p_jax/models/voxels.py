@@ -1,7 +1,7 @@
 """Static-shape sparse voxel ops: integer voxel keys, budgeted unique, 3D kernel maps, pooling.
 
 The pure-JAX stand-in for the MinkowskiEngine coordinate manager used by Fast Point Transformer
-(DESIGN.md section 5): every array has a fixed budget of rows plus a boolean `valid` mask.
+(docs/design.md section 5): every array has a fixed budget of rows plus a boolean `valid` mask.
 
 Conventions:
 - Voxel coordinates are int32 triples in the units of their level (level 0 = one voxel_size; each
