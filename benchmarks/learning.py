@@ -95,8 +95,7 @@ def colour_baseline(config, workdir: str, step: int | None = None) -> dict:
             raise ValueError(f"{db.pointcloud_paths[best]} has no colours: the baseline needs a coloured benchmark")
         points, valid, centre = batching.fit_submap(raw, config.model.num_points, best)
         fitted = batching.fit_colours(colours, len(raw), config.model.num_points, best)
-        pose = np.array(db.pose_cw[best], np.float64)
-        pose[:3, 3] += pose[:3, :3] @ centre
+        pose = evaluate._local_pose(db.pose_cw[best], centre)  # the submap's camera in its host-centred frame
         point_colours = fitted[np.asarray(kept_index(points, valid, pose.astype(np.float32), db.K[best]))]
         pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
         own, own_valid = batching.submap_in_frame(benchmark.load_submap(entry.pointcloud_path), config.model.num_points,

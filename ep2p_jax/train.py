@@ -506,7 +506,7 @@ def main(argv: list[str] | None = None) -> int:
     workdir = args.workdir or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
     try:
         last = train(config, workdir)
-    except (NonFiniteLossError, ValueError) as error:  # a bad config value: one line, no traceback
+    except (NonFiniteLossError, ValueError, FileNotFoundError) as error:  # bad config or data: one line
         if os.environ.get("EP2P_JAX_TRACEBACK") == "1":  # the full traceback when asked for
             raise
         print(f"error: {error}", file=sys.stderr)

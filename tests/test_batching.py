@@ -219,5 +219,3 @@ def test_augmentation_moves_points_and_poses_but_not_the_labels(training_set):
     same = np.asarray(a.valid) & np.asarray(b.valid)
     assert np.mean(np.asarray(a.patch_label)[same] != np.asarray(b.patch_label)[same]) <= 2e-3
     assert np.median(np.abs(np.asarray(a.uv) - np.asarray(b.uv))[same]) < 1e-3
-    with pytest.raises(ValueError, match="augmentation needs"):
-        batching.Augmentation(yaw_deg=-1.0)

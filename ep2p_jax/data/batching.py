@@ -45,15 +45,12 @@ class Augmentation:
     both poses move by one rigid motion (a rotation about gravity, world z, by up to `yaw_deg` and a
     shift of `shift_m` standard deviation per axis), so projections and labels are unchanged while
     the point encoder never sees a submap twice in the same placement; the query image's colours
-    are scaled by a random gain in [1 - colour, 1 + colour] per channel."""
+    are scaled by a random gain in [1 - colour, 1 + colour] per channel. Ranges are checked with
+    the config (`config.validate`: data.augment_*)."""
 
     yaw_deg: float = 0.0
     shift_m: float = 0.0
     colour: float = 0.0
-
-    def __post_init__(self):
-        if not (0.0 <= self.yaw_deg <= 180.0 and self.shift_m >= 0.0 and 0.0 <= self.colour < 1.0):
-            raise ValueError(f"augmentation needs 0 <= yaw_deg <= 180, shift_m >= 0 and 0 <= colour < 1, got {self}")
 
     @property
     def active(self) -> bool:
