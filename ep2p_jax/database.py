@@ -167,7 +167,8 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
             centred, mean = ep2p.centre_points(compact, kept)
             num_kept = jnp.sum(valid).astype(jnp.int32)
         colours = jnp.where(kept[:, None], colours[index], 0.0)
-        encoding = model.apply(params, centred, kept, colours, method=EP2PLoc.encode_points)
+        view_pose = pose.at[:3, 3].add(pose[:3, :3] @ mean)  # the submap's own camera, centred frame
+        encoding = model.apply(params, centred, kept, colours, view_pose, K, method=EP2PLoc.encode_points)
         return (centred, encoding.point_valid, encoding.point_desc.astype(jnp.float16), encoding.global_desc,
                 mean, num_kept)
 

@@ -313,11 +313,12 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     # local batch size, so N devices reproduce the 1-device numbers bit for bit instead of
     # drifting through Adam and the PnP (vmapped batches of 1 and 2 round differently).
     def encode(item):
-        image, points, valid, colours = item
+        image, points, valid, colours, view_pose, view_K = item
         return (model.apply(params, image, method=EP2PLoc.encode_image),
-                model.apply(params, points, valid, colours, method=EP2PLoc.encode_points))
+                model.apply(params, points, valid, colours, view_pose, view_K, method=EP2PLoc.encode_points))
 
-    image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours))
+    image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours,
+                                                positives.view_pose, positives.view_K))
 
     all_global, all_area = point_enc.global_desc, area
     if axis_name is not None:

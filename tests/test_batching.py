@@ -196,6 +196,25 @@ def test_colours_follow_their_points_through_fitting_ipr_and_compaction(training
         assert (np.asarray(out.colours[item])[~kept] == 0).all()
 
 
+def test_positives_carry_their_own_camera_in_the_centred_frame(training_set):
+    """Positives.view_pose is the submap's own camera moved into the device-centred frame: kept points
+    project with it where their host-frame coordinates (carried as colours) project with the batch's
+    submap_pose; the database builds the same frame (database._make_encoder)."""
+    queries, positives = batching.batch_indices(training_set, 0, 5, 2)
+    batch = batching.load_batch(training_set, queries, positives)
+    code = (0.05 * batch.points * batch.points_valid[..., None]).astype(np.float32)
+    out = jax.jit(lambda b: batching.prepare_positives(b, image_hw=IMAGE_HW, budget=512, stride=16))(
+        batching.Batch(*(jnp.asarray(f) for f in batch._replace(colours=code))))
+    for item in range(2):
+        kept = np.asarray(out.valid[item])
+        host = np.asarray(out.colours[item])[kept] / 0.05
+        expected, _ = geometry.project(jnp.asarray(host), jnp.asarray(batch.submap_pose[item]),
+                                       jnp.asarray(batch.submap_K[item]))
+        got, _ = geometry.project(out.points[item][kept], out.view_pose[item], out.view_K[item])
+        assert np.abs(np.asarray(out.points[item])[kept] - host).max() > 1e-2  # the frames differ
+        np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=2e-2)
+
+
 def test_augmentation_moves_points_and_poses_but_not_the_labels(training_set):
     """A rotation about gravity and a shift of each item, with both poses moved consistently, leave
     the IPR-kept set and every label unchanged (projections are invariant) while the points move;

@@ -110,3 +110,47 @@ def test_centre_and_compact_points():
         np.testing.assert_array_equal(index[:len(kept)], kept)
         np.testing.assert_array_equal(out[:len(kept)], points[kept])
         assert np.all(out[len(kept):] == 0)
+
+
+def test_view_features_match_an_opencv_projection():
+    """ep2p.view_features against cv2.projectPoints: [u, v] scaled to [-1, 1] over the image, depth / 10 m,
+    then sin / cos of pi 2^f (u, v); zero rows where not valid; clipped for points far outside."""
+    import cv2
+
+    rng = np.random.default_rng(4)
+    image_hw = (48, 64)
+    K = np.array([[40.0, 0.0, 31.5], [0.0, 38.0, 23.5], [0.0, 0.0, 1.0]])
+    rotation, _ = cv2.Rodrigues(rng.normal(size=3) * 0.3)
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, rng.normal(size=3)
+    camera = np.stack([rng.uniform(-2, 2, 50), rng.uniform(-1.5, 1.5, 50), rng.uniform(1, 12, 50)], -1)
+    points = (camera - pose[:3, 3]) @ rotation  # world points whose camera coordinates are `camera`
+    valid = rng.random(50) > 0.2
+    got = np.asarray(ep2p.view_features(jnp.asarray(points, jnp.float32), jnp.asarray(valid),
+                                        jnp.asarray(pose, jnp.float32), jnp.asarray(K, jnp.float32), image_hw))
+    uv = cv2.projectPoints(points, cv2.Rodrigues(rotation)[0], pose[:3, 3], K, None)[0][:, 0]
+    h, w = image_hw
+    scaled = np.clip(np.stack([(2 * uv[:, 0] + 1) / w - 1, (2 * uv[:, 1] + 1) / h - 1], -1), -2, 2)
+    sines = [np.sin(np.pi * 2 ** f * scaled) for f in range(ep2p.VIEW_FREQS)]
+    cosines = [np.cos(np.pi * 2 ** f * scaled) for f in range(ep2p.VIEW_FREQS)]
+    expected = np.concatenate([scaled, np.clip(camera[:, 2:] / 10.0, 0, 2)] + sines + cosines, -1) * valid[:, None]
+    assert got.shape == (50, ep2p.VIEW_FEATURES)
+    assert np.abs(scaled).max() > 1.0  # some points project outside the image: the clip is exercised
+    np.testing.assert_allclose(got, expected, atol=2e-4)
+
+
+def test_view_features_need_the_submap_camera():
+    config = configs.tiny()
+    config.point.view_features = True
+    model = EP2PLoc(config)
+    image, points, valid = model.dummy_inputs()
+    params = model.init_params(jax.random.key(0))
+    with pytest.raises(ValueError, match="view_features needs the submap's own camera"):
+        model.apply(params, points, valid, method=EP2PLoc.encode_points)
+    pose = jnp.eye(4).at[2, 3].set(4.0)
+    moved = pose.at[0, 3].set(1.0)  # the same points seen from another database camera
+    K = jnp.array([[40.0, 0.0, 31.5], [0.0, 40.0, 31.5], [0.0, 0.0, 1.0]])
+    cloud = jnp.asarray(np.random.default_rng(0).normal(size=points.shape), jnp.float32)
+    first = model.apply(params, cloud, valid, None, pose, K, method=EP2PLoc.encode_points).point_desc
+    second = model.apply(params, cloud, valid, None, moved, K, method=EP2PLoc.encode_points).point_desc
+    assert float(jnp.abs(first - second).max()) > 1e-3

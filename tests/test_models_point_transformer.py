@@ -179,3 +179,31 @@ def test_colour_features_are_an_extra_input_of_the_position_mlp(inputs):
     assert np.abs(seeing - other)[valid].max() > 1e-3
     with pytest.raises(ValueError, match="colour_features needs point colours"):
         module.apply(with_rows(extra), points, valid)
+
+
+def test_view_features_are_an_extra_input_of_the_position_mlp(inputs):
+    """view_features: VIEW_FEATURES kernel rows more in the position MLP; zero rows give the plain
+    encoder, non-zero ones make descriptors depend on the view; a missing or misshapen input fails."""
+    points, valid, _ = inputs
+    config = configs.tiny()
+    plain = ep2p.build_point_encoder(config)
+    example = (jax.ShapeDtypeStruct((NUM_POINTS, 3), jnp.float32), jax.ShapeDtypeStruct((NUM_POINTS,), bool))
+    params = testing.random_params(plain, *example, seed=0)
+    module = plain.clone(view_features=ep2p.VIEW_FEATURES)
+    view_shape = jax.ShapeDtypeStruct((NUM_POINTS, ep2p.VIEW_FEATURES), jnp.float32)
+    extra = testing.random_params(module, *example, None, view_shape, seed=5)["params"]["Dense_0"]["kernel"][3:]
+    assert extra.shape == (ep2p.VIEW_FEATURES, config.point.enc_dim)
+    first = params["params"]["Dense_0"]
+
+    def with_rows(rows):
+        return {"params": {**params["params"], "Dense_0": {**first, "kernel": jnp.concatenate([first["kernel"], rows])}}}
+
+    view = jnp.asarray(np.random.default_rng(3).uniform(-1, 1, (NUM_POINTS, ep2p.VIEW_FEATURES)), jnp.float32)
+    apply = jax.jit(module.apply)
+    zero = np.asarray(apply(with_rows(jnp.zeros_like(extra)), points, valid, None, view)[0])
+    np.testing.assert_allclose(zero, np.asarray(jax.jit(plain.apply)(params, points, valid)[0]), atol=1e-5)
+    seeing = np.asarray(apply(with_rows(extra), points, valid, None, view)[0])
+    other = np.asarray(apply(with_rows(extra), points, valid, None, -view)[0])
+    assert np.abs(seeing - other)[valid].max() > 1e-3
+    with pytest.raises(ValueError, match="view_features needs view features"):
+        module.apply(with_rows(extra), points, valid, None, view[:, :3])

@@ -315,6 +315,8 @@ class Positives(NamedTuple):
     uv: jax.Array  # f32[budget, 2] true continuous projection in the query image
     num_kept: jax.Array  # i32[] points kept by IPR before the budget
     colours: jax.Array  # f32[budget, 3] of the kept points (0 where the batch has none)
+    view_pose: jax.Array  # f32[4, 4] T_cw of the submap's own image in the centred frame
+    view_K: jax.Array  # f32[3, 3] its intrinsics
 
 
 def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, occluders=None, occluders_valid=None,
@@ -335,7 +337,8 @@ def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, oc
         occluders = jnp.where(occluders_valid[:, None], occluders - mean, 0.0)
     label, uv = patch_labels(centred, valid, pose, K, image_hw=image_hw, stride=stride, kernel_size=kernel_size,
                              occluders=occluders, occluders_valid=occluders_valid, depth_tolerance=depth_tolerance)
-    return Positives(centred, valid, pose, label, uv, num_kept, kept_colours)
+    view_pose = submap_pose.at[:3, 3].add(submap_pose[:3, :3] @ mean)
+    return Positives(centred, valid, pose, label, uv, num_kept, kept_colours, view_pose, submap_K)
 
 
 def patch_labels(points, valid, pose, K, *, image_hw, stride: int, kernel_size: int = 9, occluders=None,

@@ -36,6 +36,9 @@ def full() -> ml_collections.ConfigDict:
     c.point.num_heads = 8  # FPT LightweightSelfAttentionLayer default
     c.point.first_kernel_size = 5  # FPT attn0p1 kernel
     c.point.coordinate_scale = 0.0  # ours: > 0 feeds centred coordinates / scale (metres) to the encoder; 0 = off
+    # ours: where each point lies in its submap's own database image (ep2p.view_features) as encoder
+    # input; False = the paper's input. The database views' poses are part of the map.
+    c.point.view_features = False
     c.point.colour_features = False  # ours: point RGB as encoder input (needs <area>/pointcloud_rgb/); False = geometry only, the paper's input
     # voxels per level (5, 10, 20, 40, 80 cm): level 0 holds every point; the rest ~1.7-3.3x the
     # counts measured on a 8x6x3 m room scan of 24,576 points (18148, 9760, 3157, 856, 231;

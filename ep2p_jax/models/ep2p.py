@@ -13,9 +13,11 @@ g = model.stride = 2D patch size, P = Ph * Pw = ceil(H/g) * ceil(W/g)):
   model.apply(params, image, method=EP2PLoc.encode_image) -> ImageEncoding
       image: f32[H, W, 3] in [-1, 1]  ->  patch_desc f32[P, D] (unit norm, row-major patch grid),
                                           global_desc f32[G] (unit norm, G_I)
-  model.apply(params, points, valid[, colours], method=EP2PLoc.encode_points) -> PointEncoding
+  model.apply(params, points, valid[, colours, view_pose, view_K], method=EP2PLoc.encode_points) -> PointEncoding
       points: f32[M, 3] centred (see `centre_points`), valid: bool[M], colours: f32[M, 3] in
-      [-1, 1] (used, and required, when config.point.colour_features)
+      [-1, 1] (used, and required, when config.point.colour_features); view_pose f32[4, 4] T_cw and
+      view_K f32[3, 3] of the submap's own (database) image in the same frame (used, and required,
+      when config.point.view_features: `view_features`)
           ->  point_desc f32[M, D] (unit norm; 0 at invalid points), global_desc f32[G] (G_P),
               point_valid bool[M] (valid and kept by the voxel budget), num_voxels i32[5],
               num_dropped_points i32[], num_dropped_voxels i32[4]
@@ -97,7 +99,34 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
         voxel_size=p.voxel_size, layers=tuple(p.layers), planes=tuple(p.planes), init_dim=p.init_dim,
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
         out_dim=c.descriptor_dim, voxel_budgets=tuple(p.voxel_budgets),
-        coordinate_scale=p.get("coordinate_scale", 0.0), colour_features=p.get("colour_features", False))
+        coordinate_scale=p.get("coordinate_scale", 0.0), colour_features=p.get("colour_features", False),
+        view_features=VIEW_FEATURES if p.get("view_features", False) else 0)
+
+
+VIEW_FREQS = 3  # sine-cosine frequencies of the database-image position (`view_features`)
+VIEW_FEATURES = 4 * VIEW_FREQS + 3
+
+
+def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array,
+                  image_hw: tuple[int, int]) -> jax.Array:
+    """Where each point lies in the submap's own (database) image: f32[M, VIEW_FEATURES] (0 where not valid).
+
+    points f32[M, 3] and pose_cw f32[4, 4] (T_cw of the database camera) in one frame, K f32[3, 3] at
+    the model's image size. Features: [u, v, d] with u, v the projection scaled to [-1, 1] over the
+    image (clipped to [-2, 2]) and d = depth / 10 m (clipped to [0, 2]), then sin / cos of pi 2^f (u, v)
+    for f < VIEW_FREQS (heads.positional_encoding). Ours (the paper's points carry only xyz): the
+    database view a submap was cut from is known, and a query that retrieves it sees much of the
+    same scene from near that pose, so the point's place in that view is a prior on its patch.
+    """
+    h, w = image_hw
+    camera = points @ pose_cw[:3, :3].T + pose_cw[:3, 3]
+    depth = jnp.maximum(camera[:, 2], 1e-2)
+    u = K[0, 0] * camera[:, 0] / depth + K[0, 2]
+    v = K[1, 1] * camera[:, 1] / depth + K[1, 2]
+    uv = jnp.clip(jnp.stack([(2.0 * u + 1.0) / w - 1.0, (2.0 * v + 1.0) / h - 1.0], -1), -2.0, 2.0)
+    d = jnp.clip(camera[:, 2] / 10.0, 0.0, 2.0)[:, None]
+    out = jnp.concatenate([uv, d, heads.positional_encoding(uv, VIEW_FREQS)], -1)
+    return out * valid[:, None]
 
 
 class EP2PLoc(nn.Module):
@@ -140,8 +169,16 @@ class EP2PLoc(nn.Module):
         patch_desc = self.image_encoder(image)
         return ImageEncoding(patch_desc, self.image_vlad(patch_desc, jnp.ones(patch_desc.shape[:1], bool)))
 
-    def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None) -> PointEncoding:
-        point_desc, aux = self.point_encoder(points, valid, colours if self.config.point.get("colour_features") else None)
+    def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
+                      view_pose: jax.Array | None = None, view_K: jax.Array | None = None) -> PointEncoding:
+        view = None
+        if self.config.point.get("view_features", False):
+            if view_pose is None or view_K is None:
+                raise ValueError("model.point.view_features needs the submap's own camera (view_pose f32[4, 4] "
+                                 "T_cw and view_K f32[3, 3], in the frame of the points)")
+            view = view_features(points, valid, view_pose, view_K, tuple(self.config.image_hw))
+        point_desc, aux = self.point_encoder(points, valid, colours if self.config.point.get("colour_features") else None,
+                                             view)
         global_desc = self.point_vlad(point_desc, aux["point_valid"])
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
                              aux["num_dropped_points"], aux["num_dropped_voxels"])
@@ -160,7 +197,7 @@ class EP2PLoc(nn.Module):
         """Touches every submodule (used by init): returns (ImageEncoding, PointEncoding, logits,
         pixel features at the patch centres f[P, D], weights f[M, 2] for the first patch)."""
         image_enc = self.encode_image(image)
-        point_enc = self.encode_points(points, valid, jnp.zeros_like(points))
+        point_enc = self.encode_points(points, valid, jnp.zeros_like(points), jnp.eye(4), jnp.eye(3))
         logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc)
         pixel_desc = self.pixel_features(image_enc.patch_desc, jnp.zeros(image_enc.patch_desc.shape[:1] + (2,)))
         weights = self.pnp_weights(point_enc.point_desc, jnp.broadcast_to(pixel_desc[0], point_enc.point_desc.shape))

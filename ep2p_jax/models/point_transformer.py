@@ -148,6 +148,9 @@ class FastPointTransformer(nn.Module):
     # ours: True adds per-point features (colour in [-1, 1]) to the same input, so descriptors see
     # what a point looks like (S3DIS scans, FPT's own S3DIS setting and the synthetic maps carry RGB)
     colour_features: bool = False
+    # ours: > 0 = the width of per-point view features (where the point lies in its submap's own
+    # database image: ep2p.view_features) added to the same input; 0 = off
+    view_features: int = 0
 
     def _blocks(self, stage: int, feats, level: _Level):
         for _ in range(self.layers[stage]):
@@ -161,12 +164,16 @@ class FastPointTransformer(nn.Module):
         return nn.relu(MaskedNorm()(out, level.valid))
 
     @nn.compact
-    def __call__(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None):
+    def __call__(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
+                 view: jax.Array | None = None):
         if points.ndim != 2 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape [M, 3], got {points.shape}")
         if self.colour_features and (colours is None or colours.shape != points.shape):
             raise ValueError(f"model.point.colour_features needs point colours f32[M, 3] in [-1, 1], got "
                              f"{None if colours is None else colours.shape} (a benchmark with pointcloud_rgb/)")
+        if self.view_features and (view is None or view.shape != points.shape[:1] + (self.view_features,)):
+            raise ValueError(f"model.point.view_features needs view features f32[M, {self.view_features}], got "
+                             f"{None if view is None else view.shape}")
         if valid.shape != points.shape[:1]:
             raise ValueError(f"valid must have shape [{points.shape[0]}], got {valid.shape}")
         if len(self.voxel_budgets) != 5 or len(self.layers) != 8 or len(self.planes) != 8:
@@ -185,6 +192,8 @@ class FastPointTransformer(nn.Module):
             pos_embs = jnp.concatenate([point_offsets, points * (point_valid[:, None] / self.coordinate_scale)], -1)
         if self.colour_features:
             pos_embs = jnp.concatenate([pos_embs, colours * point_valid[:, None]], -1)
+        if self.view_features:
+            pos_embs = jnp.concatenate([pos_embs, view * point_valid[:, None]], -1)
         for _ in range(2):  # enc_mlp: (Linear, BN, Tanh) x 2
             pos_embs = jnp.tanh(MaskedNorm()(nn.Dense(self.enc_dim)(pos_embs), point_valid))
         voxel_feats, _ = voxels.segment_mean(pos_embs, point_to_voxel, point_valid, budgets[0])
