@@ -23,14 +23,48 @@ def load_config_file(path: str | os.PathLike) -> ml_collections.ConfigDict:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"config file not found: {path}")
     spec = importlib.util.spec_from_file_location(f"ep2p_config_{abs(hash(path))}", path)
+    if spec is None or spec.loader is None or not path.endswith(".py"):
+        raise ConfigFileError(f"config file {path} is not a Python file: pass one that defines get_config(), "
+                              f"e.g. experiments/synthetic.py (a workdir's config.json is read by evaluate and "
+                              f"localize through --workdir)")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
-        raise AttributeError(f"config file {path} defines no get_config()")
+        raise ConfigFileError(f"config file {path} defines no get_config()")
     config = module.get_config()
     if not isinstance(config, ml_collections.ConfigDict):
-        raise TypeError(f"{path}: get_config() must return an ml_collections.ConfigDict, got {type(config)}")
+        raise ConfigFileError(f"{path}: get_config() must return an ml_collections.ConfigDict, got {type(config)}")
     return config
+
+
+class ConfigFileError(AttributeError, ValueError):
+    """A config file that is not one (not Python, no get_config(), a wrong return type); an
+    AttributeError as before, and a ValueError so that commands print it in one line."""
+
+
+class ConfigKeyError(KeyError, ValueError):
+    """An override naming no key or a group; str() is the message itself (KeyError's adds quotes)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def flat_items(tree: dict, prefix: str = "") -> dict:
+    """{"a.b.c": leaf} of a nested dict (lists and tuples are leaves, as tuples)."""
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(flat_items(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def differing_keys(old: dict, new: dict) -> list[str]:
+    """Keys (dotted) whose values differ between two nested config dicts, or that only one has."""
+    a, b = flat_items(old), flat_items(new)
+    normalise = lambda v: json.loads(json.dumps(v, default=str))  # noqa: E731 (tuples = lists, as stored)
+    return sorted(k for k in set(a) | set(b) if k not in a or k not in b or normalise(a[k]) != normalise(b[k]))
 
 
 def _parse_value(text: str, current: Any, key: str) -> Any:
@@ -47,6 +81,10 @@ def _parse_value(text: str, current: Any, key: str) -> Any:
         raise ValueError(f"--config.{key}: expected True or False, got {text!r}")
     if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
+    if isinstance(current, int) and not isinstance(current, bool) and isinstance(value, float):
+        if not value.is_integer():
+            raise ValueError(f"--config.{key}: expected an integer, got {text!r}")
+        value = int(value)
     if isinstance(current, tuple) and isinstance(value, list):
         value = tuple(value)
     if isinstance(current, tuple) and not isinstance(value, tuple):
@@ -76,13 +114,13 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str])
         parts = key.split(".")
         for part in parts[:-1]:
             if part not in node or not isinstance(node[part], ml_collections.ConfigDict):
-                raise KeyError(f"--config.{key}: no config group {part!r}")
+                raise ConfigKeyError(f"--config.{key}: no config group {part!r}")
             node = node[part]
         if parts[-1] not in node:
-            raise KeyError(f"--config.{key}: unknown key (known: {sorted(node.keys())})")
+            raise ConfigKeyError(f"--config.{key}: unknown key (known: {sorted(node.keys())})")
         current = node[parts[-1]]
         if isinstance(current, ml_collections.ConfigDict):
-            raise KeyError(f"--config.{key} is a group; set one of its keys {sorted(current.keys())}")
+            raise ConfigKeyError(f"--config.{key} is a group; set one of its keys {sorted(current.keys())}")
         with node.unlocked():
             node[parts[-1]] = _parse_value(raw, current, key)
     return config

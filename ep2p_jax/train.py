@@ -7,7 +7,9 @@ DIR/loss_curves.png; resumes automatically from the latest checkpoint in DIR.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import signal
@@ -269,22 +271,57 @@ def checkpoint_manager(workdir: str, config: ml_collections.ConfigDict, create: 
     return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, "checkpoints")), options=options)
 
 
-def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None = None) -> tuple[dict, int]:
-    """(state, step) from the latest checkpoint (or the given step's), or the given state and 0."""
+def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None = None,
+                   set_aside: bool = False) -> tuple[dict, int]:
+    """(state, step) from the latest checkpoint (or the given step's), or the given state and 0.
+
+    Without a given step, a latest checkpoint that does not restore while an earlier one does (a
+    crash or a full disk during the save) is skipped with a warning; `set_aside` (training) renames it
+    to `corrupt-<step>` so that the resumed run can save that step again (nothing is deleted). When no
+    checkpoint restores, the latest's error is raised as CheckpointMismatchError."""
     if step is not None and step not in manager.all_steps():
         raise FileNotFoundError(f"no checkpoint of step {step} in {manager.directory} (kept: {sorted(manager.all_steps())})")
-    step = manager.latest_step() if step is None else step
-    if step is None:
+    candidates = sorted(manager.all_steps(), reverse=True) if step is None else [step]
+    if not candidates:
         return state, 0
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
+    first_error, unreadable = None, []
+    for candidate in candidates:
+        try:
+            restored = manager.restore(candidate, args=ocp.args.StandardRestore(abstract))
+        except Exception as error:  # noqa: BLE001 (orbax / TensorStore raise many kinds)
+            first_error = first_error or error
+            unreadable.append(candidate)
+            continue
+        for bad in unreadable:
+            print(f"warning: checkpoint {bad} in {manager.directory} does not restore ({str(first_error)[:200]}); "
+                  f"using checkpoint {candidate}" + (f" and keeping the unreadable one as corrupt-{bad}"
+                                                     if set_aside else ""), file=sys.stderr)
+            if set_aside:
+                os.replace(os.path.join(manager.directory, str(bad)), os.path.join(manager.directory, f"corrupt-{bad}"))
+        if unreadable and set_aside:
+            manager.reload()
+        return restored, int(candidate)
+    raise CheckpointMismatchError(
+        f"checkpoint {candidates[0]} in {manager.directory} does not match this config's model and trainer state "
+        f"(written by another model config or an older version of ep2p_jax): use a new --workdir, or the "
+        f"config it was trained with. orbax: {str(first_error)[:300]}")
+
+
+def _config_difference(config_path: str, config: ml_collections.ConfigDict) -> str:
+    """' Keys that differ from <workdir>/config.json: ...' (empty when there is none to compare)."""
     try:
-        restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
-    except ValueError as error:  # orbax's structure/shape mismatch
-        raise CheckpointMismatchError(
-            f"checkpoint {step} in {manager.directory} does not match this config's model and trainer state "
-            f"(written by another model config or an older version of ep2p_jax): use a new --workdir, or the "
-            f"config it was trained with. orbax: {str(error)[:300]}") from None
-    return restored, int(step)
+        with open(config_path, encoding="utf-8") as handle:
+            old = json.load(handle)
+    except (OSError, ValueError):
+        return ""
+    new = json.loads(config_lib.to_json(config))
+    keys = [k for k in config_lib.differing_keys(old, new) if not k.startswith("eval.")]
+    if not keys:
+        return ""
+    old_flat, new_flat = config_lib.flat_items(old), config_lib.flat_items(new)
+    shown = ", ".join(f"{k} ({old_flat.get(k, 'absent')!r} -> {new_flat.get(k, 'absent')!r})" for k in keys[:8])
+    return f" Keys that differ from {config_path}: {shown}" + (f" and {len(keys) - 8} more" if len(keys) > 8 else "")
 
 
 class CheckpointMismatchError(ValueError):
@@ -292,14 +329,12 @@ class CheckpointMismatchError(ValueError):
 
 
 class MetricsLog:
-    """DIR/metrics.jsonl, one JSON object per logged step; entries past a resumed step are dropped."""
+    """DIR/metrics.jsonl, one JSON object per logged step; entries past a resumed step are dropped,
+    and so is a torn line (a crash or a full disk mid-write), with a warning."""
 
     def __init__(self, path: str, resume_step: int):
         self.path = path
-        kept = []
-        if os.path.isfile(path):
-            with open(path, encoding="utf-8") as handle:
-                kept = [line for line in handle if line.strip() and json.loads(line)["step"] <= resume_step]
+        kept = [json.dumps(r) + "\n" for r in _read_jsonl(path) if r["step"] <= resume_step]
         tmp = f"{path}.tmp"
         with open(tmp, "w", encoding="utf-8") as handle:
             handle.writelines(kept)
@@ -315,11 +350,30 @@ class MetricsLog:
 
 
 def read_metrics(workdir: str) -> list[dict]:
-    path = os.path.join(workdir, "metrics.jsonl")
+    return _read_jsonl(os.path.join(workdir, "metrics.jsonl"))
+
+
+def _read_jsonl(path: str) -> list[dict]:
+    """The records of a metrics.jsonl; lines that do not parse (a torn write) are skipped with a warning."""
     if not os.path.isfile(path):
         return []
-    with open(path, encoding="utf-8") as handle:
-        return [json.loads(line) for line in handle if line.strip()]
+    records, torn = [], 0
+    with open(path, encoding="utf-8", errors="replace") as handle:
+        for line in handle:
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                torn += 1
+                continue
+            if isinstance(record, dict) and "step" in record:
+                records.append(record)
+            else:
+                torn += 1
+    if torn:
+        print(f"warning: {path}: skipped {torn} unreadable line(s) (a torn write?)", file=sys.stderr)
+    return records
 
 
 def _running_median(values: np.ndarray, window: int) -> np.ndarray:
@@ -398,11 +452,43 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     config_lib.validate(config)
     maybe_initialize_distributed()
     os.makedirs(workdir, exist_ok=True)
+    with workdir_lock(workdir):
+        return _train_locked(config, workdir, progress)
+
+
+class WorkdirBusyError(ValueError):
+    """Another process trains in this workdir."""
+
+
+@contextlib.contextmanager
+def workdir_lock(workdir: str):
+    """An exclusive lock on <workdir>/.lock (flock: released when the process ends, however it ends)."""
+    path = os.path.join(workdir, ".lock")
+    handle = open(path, "a+", encoding="utf-8")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.seek(0)
+        holder = handle.read().strip() or "unknown"
+        handle.close()
+        raise WorkdirBusyError(f"workdir {workdir} is in use by another training run (process {holder}): wait for it "
+                               f"to finish or pass another --workdir") from None
+    try:
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        yield
+    finally:
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        handle.close()
+
+
+def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: bool) -> dict:
     ensure_benchmark(config)
     train_areas, test_areas = resolve_areas(config)
     with config.unlocked():
         config.data.train_areas, config.data.test_areas = train_areas, test_areas
-    config_lib.write_config(config, os.path.join(workdir, "config.json"))
 
     # -- mesh and input
     mesh = make_mesh(config.train.num_devices)
@@ -424,7 +510,16 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     root_rng = jax.random.PRNGKey(config.seed)
     model, optimizer, state = create_state(config, jax.random.fold_in(root_rng, 0))
     manager = checkpoint_manager(workdir, config)
-    state, start_step = restore_latest(manager, state)
+    config_path = os.path.join(workdir, "config.json")
+    try:
+        state, start_step = restore_latest(manager, state, set_aside=True)
+    except CheckpointMismatchError as error:
+        raise CheckpointMismatchError(f"{error}{_config_difference(config_path, config)}") from None
+    if start_step > config.train.num_steps:
+        raise ValueError(f"{workdir} holds a checkpoint at step {start_step}, beyond train.num_steps = "
+                         f"{config.train.num_steps}: pass --config.train.num_steps={start_step} or more to continue "
+                         f"it, or another --workdir (nothing was changed)")
+    config_lib.write_config(config, config_path)  # only now: a refused resume leaves the workdir as it was
     state = replicate(state, mesh)
     train_step = compiled_train_step(model, optimizer, config, mesh)
     step_rng = jax.random.fold_in(root_rng, 1)
@@ -502,9 +597,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _request_termination)
     args, overrides = parse_args(sys.argv[1:] if argv is None else argv)
     compile_cache.enable_persistent_cache()
-    config = config_lib.apply_overrides(config_lib.load_config_file(args.config), overrides)
     workdir = args.workdir or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
     try:
+        config = config_lib.apply_overrides(config_lib.load_config_file(args.config), overrides)
         last = train(config, workdir)
     except (NonFiniteLossError, ValueError, FileNotFoundError) as error:  # bad config or data: one line
         if os.environ.get("EP2P_JAX_TRACEBACK") == "1":  # the full traceback when asked for

@@ -1,0 +1,114 @@
+"""Workdir integrity (issue #17): a refused resume leaves the workdir as it was, torn metrics lines
+and unreadable checkpoints do not stop a resume, one trainer per workdir, config-file errors in one line."""
+
+import json
+import os
+import shutil
+
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from ep2p_jax import config as config_lib, train
+from conftest import REPO, tiny_config
+
+
+def _copy_run(reference_run, tmp_path):
+    workdir = tmp_path / "copy"
+    shutil.copytree(reference_run[0], workdir)
+    return workdir
+
+
+def _train_command(tiny_benchmark, workdir, *overrides):
+    return [os.path.join(REPO, "experiments", "tiny.py"), "--workdir", str(workdir),
+            f"--config.data.root={tiny_benchmark}", "--config.data.synthetic_preset=", "--config.train.num_devices=1",
+            "--config.train.checkpoint_every=3", *overrides]
+
+
+def test_incompatible_resume_names_the_keys_and_keeps_config_json(tiny_benchmark, reference_run, tmp_path, capsys):
+    workdir = _copy_run(reference_run, tmp_path)
+    before = (workdir / "config.json").read_bytes()
+    code = train.main(_train_command(tiny_benchmark, workdir, "--config.train.num_steps=9",
+                                     "--config.model.descriptor_dim=16"))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and err[0].startswith("error: checkpoint 6 ")
+    assert "model.descriptor_dim (32 -> 16)" in err[0]
+    assert (workdir / "config.json").read_bytes() == before
+
+
+def test_num_steps_below_the_latest_checkpoint_is_refused(tiny_benchmark, reference_run, tmp_path, capsys):
+    workdir = _copy_run(reference_run, tmp_path)
+    before = (workdir / "config.json").read_bytes()
+    code = train.main(_train_command(tiny_benchmark, workdir, "--config.train.num_steps=4"))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and err == [f"error: {workdir} holds a checkpoint at step 6, beyond train.num_steps = 4: pass "
+                                 f"--config.train.num_steps=6 or more to continue it, or another --workdir "
+                                 f"(nothing was changed)"]
+    assert (workdir / "config.json").read_bytes() == before
+
+
+def test_a_torn_metrics_line_is_dropped_with_a_warning(tmp_path, capsys):
+    path = tmp_path / "metrics.jsonl"
+    good = [{"step": 10, "loss": 1.5}, {"step": 20, "loss": 1.25}]
+    path.write_text("".join(json.dumps(r) + "\n" for r in good) + '{"step": 30, "lo')
+    assert train.read_metrics(str(tmp_path)) == good
+    assert "skipped 1 unreadable line" in capsys.readouterr().err
+    log = train.MetricsLog(str(path), resume_step=20)
+    log.write({"step": 30, "loss": 1.0})
+    log.close()
+    assert [json.loads(line) for line in path.read_text().splitlines()] == good + [{"step": 30, "loss": 1.0}]
+
+
+def test_an_unreadable_latest_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
+    config = config_lib.base_config("tiny")
+    manager = train.checkpoint_manager(str(tmp_path), config)
+    for step in (3, 6):
+        manager.save(step, args=ocp.args.StandardSave({"step": jnp.int32(step), "w": jnp.full(2, float(step))}))
+    manager.wait_until_finished()
+    for root, _, files in os.walk(tmp_path / "checkpoints" / "6"):  # a save torn by a crash or a full disk
+        for name in files:
+            if not name.startswith("_CHECKPOINT_METADATA"):
+                open(os.path.join(root, name), "wb").close()
+    template = {"step": jnp.int32(0), "w": jnp.zeros(2)}
+    # read-only (localize, evaluate): falls back, changes nothing
+    state, step = train.restore_latest(train.checkpoint_manager(str(tmp_path), config, create=False), template)
+    assert step == 3 and np.all(np.asarray(state["w"]) == 3)
+    assert (tmp_path / "checkpoints" / "6").exists() and "checkpoint 6" in capsys.readouterr().err
+    # training: the unreadable one is kept aside, so the resumed run can save step 6 again
+    manager = train.checkpoint_manager(str(tmp_path), config)
+    state, step = train.restore_latest(manager, template, set_aside=True)
+    assert step == 3 and (tmp_path / "checkpoints" / "corrupt-6").is_dir()
+    manager.save(6, args=ocp.args.StandardSave({"step": jnp.int32(6), "w": jnp.full(2, 6.0)}))
+    manager.wait_until_finished()
+    assert manager.latest_step() == 6
+
+
+def test_one_trainer_per_workdir(tmp_path):
+    with train.workdir_lock(str(tmp_path)):
+        with pytest.raises(train.WorkdirBusyError, match=f"in use by another training run \\(process {os.getpid()}\\)"):
+            with train.workdir_lock(str(tmp_path)):
+                pass
+    with train.workdir_lock(str(tmp_path)):  # released
+        pass
+
+
+@pytest.mark.parametrize("name, text, override, message", [
+    ("config.json", "{}", None, "is not a Python file"),
+    ("noget.py", "x = 1\n", None, "defines no get_config"),
+    ("tiny.py", None, "--config.train.num_steps=2.5", "--config.train.num_steps: expected an integer, got '2.5'"),
+    ("tiny.py", None, "--config.train.nonsense=1", "--config.train.nonsense: unknown key"),
+])
+def test_config_file_and_override_errors_are_one_line(tmp_path, capsys, name, text, override, message):
+    path = os.path.join(REPO, "experiments", name) if text is None else str(tmp_path / name)
+    if text is not None:
+        (tmp_path / name).write_text(text)
+    code = train.main([path, "--workdir", str(tmp_path / "run")] + ([override] if override else []))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and err[0].startswith("error: ") and message in err[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_integral_float_for_an_int_key_is_accepted():
+    config = config_lib.apply_overrides(config_lib.base_config("tiny"), ["train.num_steps=20.0"])
+    assert config.train.num_steps == 20 and isinstance(config.train.num_steps, int)
