@@ -151,6 +151,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(0 <= data.augment_yaw_deg <= 180, "data.augment_yaw_deg", "degrees in [0, 180]")
     need(data.augment_shift_m >= 0, "data.augment_shift_m", ">= 0 metres")
     need(0 <= data.augment_colour < 1, "data.augment_colour", "a gain spread in [0, 1)")
+    need(int(data.own_positive_steps) >= 0, "data.own_positive_steps", "a step >= 0 (0 = off)")
     for key in ("visibility_hidden", "cross_attention_heads"):
         need(int(config.model.heads[key]) >= 0, f"model.heads.{key}", "an integer >= 0 (0 = off)")
     heads_count = int(config.model.heads.cross_attention_heads)
@@ -220,6 +221,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.data.augment_yaw_deg = 0.0
     config.data.augment_shift_m = 0.0
     config.data.augment_colour = 0.0
+    # Curriculum (ours; 0 = off): before this step each positive is the query's own submap (the
+    # easiest pair: with model.point.view_features the patch is then given), then covering ones.
+    config.data.own_positive_steps = 0
 
     config.model = model_configs.get_config(model_name)
 

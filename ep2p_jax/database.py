@@ -178,7 +178,7 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
 def _colours_for(config: ml_collections.ConfigDict, pointcloud_path: str, count: int):
     """The submap's colours when the model reads them (None otherwise); a model trained with colours
     fails on a benchmark without them instead of silently seeing black points."""
-    if not config.model.point.get("colour_features", False):
+    if not (config.model.point.get("colour_features", False) or config.model.point.get("view_image", False)):
         return None
     colours = benchmark.load_submap_colours(pointcloud_path, count)
     if colours is None:

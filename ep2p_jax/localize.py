@@ -39,6 +39,9 @@ CORRESPONDENCE_FRACTION = 4
 # 1 / sigma): misclassified patches give gross outliers that least squares would follow.
 TEST_HUBER_DELTA = 2.0
 INLIER_THRESHOLD_PX = 2.0  # reprojection error of an inlier, as the pixel-accuracy tolerance
+# `success` also needs this many inliers (a converged solve on a handful of consistent matches is no
+# pose; 6 = the smallest set that over-determines the 6 degrees of freedom)
+MIN_SUCCESS_INLIERS = 6
 PIXEL_SEARCH_BATCH = 16  # points per step of the pixel search: a [16, g*g, D] block stays in cache
 RANSAC_ITERATIONS = 1000  # OpenCV EPnP + RANSAC ablation (confidence 0.999)
 
@@ -58,7 +61,7 @@ class LocalizeOutput(NamedTuple):
     retrieved: jax.Array  # i32[k] database indices by increasing distance; anchor = retrieved[0]
     inliers: jax.Array  # i32[] correspondences reprojecting within INLIER_THRESHOLD_PX
     cost: jax.Array  # f32[] PnP cost at the solution (NaN for epnp_ransac)
-    success: jax.Array  # bool[] solver converged, well conditioned, enough correspondences
+    success: jax.Array  # bool[] solver converged, well conditioned, >= MIN_SUCCESS_INLIERS inliers
     num_correspondences: jax.Array  # i32[]
     global_dist: jax.Array  # f32[S] descriptor distance to every submap
     patch_class: jax.Array  # i32[k, B] predicted class of each retrieved point (0 = not in image)
@@ -226,9 +229,10 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
             pose_local, cost, success = stages.solve(x2d, x3d, w2d, match_valid, K)
         else:  # solved on the host by `epnp_ransac`
             pose_local, cost, success = jnp.full((4, 4), jnp.nan), jnp.nan, jnp.zeros((), bool)
+        inliers = reprojection_inliers(pose_local, x2d, x3d, match_valid, K)
         return LocalizeOutput(
             pose=to_world(pose_local, db, retrieved[0]), pose_local=pose_local, retrieved=retrieved,
-            inliers=reprojection_inliers(pose_local, x2d, x3d, match_valid, K), cost=cost, success=success,
+            inliers=inliers, cost=cost, success=success & (inliers >= MIN_SUCCESS_INLIERS),
             num_correspondences=jnp.sum(match_valid).astype(jnp.int32), global_dist=global_dist,
             patch_class=patch_class.reshape(k, budget), match_index=match_index, x2d=x2d, x3d=x3d, w2d=w2d,
             match_valid=match_valid, best_patch=best_patch.reshape(k, budget))
@@ -297,7 +301,7 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
         return out._replace(pose=world_pose_f64(pose_local, centroid).astype(np.float32),
                             pose_local=pose_local.astype(np.float32), inliers=np.int32(inliers),
-                            success=np.bool_(np.all(np.isfinite(pose_local))))
+                            success=np.bool_(np.all(np.isfinite(pose_local)) and inliers >= MIN_SUCCESS_INLIERS))
 
     localize.num_traces = lambda: counter[0]
     localize.solver = solver
@@ -327,7 +331,11 @@ def workdir_config(workdir: str) -> ml_collections.ConfigDict:
     path = os.path.join(workdir, "config.json")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path} not found: {workdir} is not a training workdir")
-    return config_lib.from_json(path)
+    try:
+        return config_lib.from_json(path)
+    except (ValueError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not a readable config ({error}): rerun training in this workdir to rewrite it, "
+                         f"or pass another --workdir") from None
 
 
 def load_localize(workdir: str, config: ml_collections.ConfigDict | None = None):
@@ -362,13 +370,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
     except ValueError:
-        parser.error(f"--intrinsics must be four numbers fx,fy,cx,cy, got {args.intrinsics!r}")
-    config = workdir_config(args.workdir)
+        fx = fy = cx = cy = float("nan")
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        print(f"error: --intrinsics must be four finite numbers fx,fy,cx,cy with focal lengths fx, fy > 0 "
+              f"(pixels), got {args.intrinsics!r}", file=sys.stderr)
+        return 2
     try:
+        config = workdir_config(args.workdir)
         localize, db = load_localize(args.workdir, config)
         pixels, K = benchmark.load_image(args.image, tuple(config.model.image_hw),
                                          np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64))
-    except (FileNotFoundError, database_lib.DatabaseMismatchError, benchmark.BenchmarkFormatError) as error:
+    except (FileNotFoundError, ValueError, database_lib.DatabaseMismatchError, benchmark.BenchmarkFormatError) as error:
+        if os.environ.get("EP2P_JAX_TRACEBACK") == "1":  # the full traceback when asked for
+            raise
         print(f"error: {error}", file=sys.stderr)
         return 1
     out = jax.device_get(localize(Query(pixels, K), database_lib.device_arrays(db)))

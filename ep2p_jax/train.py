@@ -499,10 +499,11 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
         config.model.num_points, config.data.visible_distance, config.data.positive_min_coverage, config.seed,
         splits=tuple(config.data.train_splits))
     data = dataclasses.replace(data, augment=batching.Augmentation(
-        config.data.augment_yaw_deg, config.data.augment_shift_m, config.data.augment_colour))
-    if config.model.point.colour_features and not data.has_colours:
+        config.data.augment_yaw_deg, config.data.augment_shift_m, config.data.augment_colour),
+        own_positive_steps=int(config.data.own_positive_steps))
+    if (config.model.point.colour_features or config.model.point.view_image) and not data.has_colours:
         raise FileNotFoundError(
-            f"model.point.colour_features is on but the benchmark in {config.data.root} has no point colours "
+            f"model.point.colour_features / view_image is on but the benchmark in {config.data.root} has no point colours "
             f"(<area>/pointcloud_rgb/): regenerate it (python -m data_prep.synthetic --out {config.data.root} "
             f"--overwrite) or set --config.model.point.colour_features=False")
 

@@ -238,3 +238,23 @@ def test_augmentation_moves_points_and_poses_but_not_the_labels(training_set):
     same = np.asarray(a.valid) & np.asarray(b.valid)
     assert np.mean(np.asarray(a.patch_label)[same] != np.asarray(b.patch_label)[same]) <= 2e-3
     assert np.median(np.abs(np.asarray(a.uv) - np.asarray(b.uv))[same]) < 1e-3
+
+
+def test_own_positive_curriculum_then_the_plain_batches(training_set):
+    """data.own_positive_steps: before the step every positive is the query itself; from it on the
+    batches are exactly the plain run's (the draw is made either way)."""
+    import dataclasses
+
+    curriculum = dataclasses.replace(training_set, own_positive_steps=5)
+    assert any(len(c) > 1 for c in training_set.positives)  # there are other positives to replace
+    replaced = 0
+    for step in range(10):
+        plain_q, plain_p = batching.batch_indices(training_set, 1, step, 4)
+        q, p = batching.batch_indices(curriculum, 1, step, 4)
+        np.testing.assert_array_equal(q, plain_q)
+        if step < 5:
+            np.testing.assert_array_equal(p, q)
+            replaced += int((plain_p != plain_q).sum())
+        else:
+            np.testing.assert_array_equal(p, plain_p)
+    assert replaced > 0

@@ -113,6 +113,7 @@ def test_localize_compiles_once_and_returns_consistent_outputs(setup, localize_f
         assert out.patch_class.shape == (k, config.model.point_budget)
         assert int(out.num_correspondences) == int(out.match_valid.sum())
         assert 0 <= int(out.inliers) <= int(out.num_correspondences)
+        assert not bool(out.success) or int(out.inliers) >= localize.MIN_SUCCESS_INLIERS  # success = enough inliers
         assert np.all(out.patch_class[~db.valid[out.retrieved]] >= 0)
         matched = out.x2d[out.match_valid]
         assert np.all((matched >= 0) & (matched <= 63)) and np.all(out.w2d[out.match_valid] > 0)
@@ -162,3 +163,12 @@ def test_load_localize_and_the_command_line(reference_run, setup, tmp_path, caps
     assert localize.main(["--workdir", str(workdir), "--image", str(tmp_path / "none.png"),
                           "--intrinsics", "50,50,31.5,31.5"]) == 1
     assert "cannot read image" in capsys.readouterr().err
+    assert bool(printed["success"]) <= (printed["inliers"] >= localize.MIN_SUCCESS_INLIERS)
+    for bad in ("0,50,31.5,31.5", "-50,50,31.5,31.5", "nan,50,31.5,31.5", "50,inf,31.5,31.5", "50,50,31.5", "a,b,c,d"):
+        assert localize.main(["--workdir", str(workdir), "--image", entry.image_path, "--intrinsics", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: --intrinsics must be four finite numbers"), (bad, err)
+    (workdir / "config.json").write_text('{"data": ')  # a torn config.json: one line, exit 1
+    assert localize.main(["--workdir", str(workdir), "--image", entry.image_path, "--intrinsics", "50,50,31.5,31.5"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a readable config" in err[0]

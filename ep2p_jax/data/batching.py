@@ -37,6 +37,9 @@ class TrainingSet:
     num_points: int  # submap size M fed to IPR
     has_colours: bool = False  # every submap has point colours (benchmark.load_submap_colours)
     augment: "Augmentation | None" = None  # applied by `load_batch` when it is given a step seed
+    # curriculum (config data.own_positive_steps): before this step every positive is the query's own
+    # submap (drawn the same way, then replaced, so later batches equal the plain run's)
+    own_positive_steps: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,7 +160,8 @@ def batch_indices(data: TrainingSet, seed: int, step: int, batch_size: int) -> t
         members = np.flatnonzero(data.area_of == chosen[slot % len(chosen)])
         query = int(rng.choice(members))
         queries.append(query)
-        positives.append(int(rng.choice(data.positives[query])))
+        positive = int(rng.choice(data.positives[query]))
+        positives.append(query if step < data.own_positive_steps else positive)
     return np.asarray(queries, np.int32), np.asarray(positives, np.int32)
 
 

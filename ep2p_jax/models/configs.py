@@ -39,6 +39,10 @@ def full() -> ml_collections.ConfigDict:
     # ours: where each point lies in its submap's own database image (ep2p.view_features) as encoder
     # input; False = the paper's input. The database views' poses are part of the map.
     c.point.view_features = False
+    # ours: the submap's colours rendered into that view (models.view.render_view), through the image
+    # encoder, and read at each point's projection, added to its descriptor (a siamese cue: the no-learning
+    # match of such renderings with the query beats the trained networks, docs/probes.md); needs colours
+    c.point.view_image = False
     c.point.colour_features = False  # ours: point RGB as encoder input (needs <area>/pointcloud_rgb/); False = geometry only, the paper's input
     # voxels per level (5, 10, 20, 40, 80 cm): level 0 holds every point; the rest ~1.7-3.3x the
     # counts measured on a 8x6x3 m room scan of 24,576 points (18148, 9760, 3157, 856, 231;

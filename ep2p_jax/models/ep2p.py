@@ -49,7 +49,8 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from ep2p_jax.models import configs, heads, netvlad, point_transformer, swin
+from ep2p_jax.models import configs, heads, netvlad, point_transformer, swin, view
+from ep2p_jax.models.point_transformer import l2_normalize
 
 
 class ImageEncoding(NamedTuple):
@@ -103,30 +104,9 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
         view_features=VIEW_FEATURES if p.get("view_features", False) else 0)
 
 
-VIEW_FREQS = 3  # sine-cosine frequencies of the database-image position (`view_features`)
-VIEW_FEATURES = 4 * VIEW_FREQS + 3
-
-
-def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array,
-                  image_hw: tuple[int, int]) -> jax.Array:
-    """Where each point lies in the submap's own (database) image: f32[M, VIEW_FEATURES] (0 where not valid).
-
-    points f32[M, 3] and pose_cw f32[4, 4] (T_cw of the database camera) in one frame, K f32[3, 3] at
-    the model's image size. Features: [u, v, d] with u, v the projection scaled to [-1, 1] over the
-    image (clipped to [-2, 2]) and d = depth / 10 m (clipped to [0, 2]), then sin / cos of pi 2^f (u, v)
-    for f < VIEW_FREQS (heads.positional_encoding). Ours (the paper's points carry only xyz): the
-    database view a submap was cut from is known, and a query that retrieves it sees much of the
-    same scene from near that pose, so the point's place in that view is a prior on its patch.
-    """
-    h, w = image_hw
-    camera = points @ pose_cw[:3, :3].T + pose_cw[:3, 3]
-    depth = jnp.maximum(camera[:, 2], 1e-2)
-    u = K[0, 0] * camera[:, 0] / depth + K[0, 2]
-    v = K[1, 1] * camera[:, 1] / depth + K[1, 2]
-    uv = jnp.clip(jnp.stack([(2.0 * u + 1.0) / w - 1.0, (2.0 * v + 1.0) / h - 1.0], -1), -2.0, 2.0)
-    d = jnp.clip(camera[:, 2] / 10.0, 0.0, 2.0)[:, None]
-    out = jnp.concatenate([uv, d, heads.positional_encoding(uv, VIEW_FREQS)], -1)
-    return out * valid[:, None]
+VIEW_FEATURES = view.VIEW_FEATURES  # re-exported: the encoder input width
+VIEW_FREQS = view.VIEW_FREQS
+view_features = view.view_features
 
 
 class EP2PLoc(nn.Module):
@@ -155,6 +135,8 @@ class EP2PLoc(nn.Module):
                                                 c.heads.get("cross_attention_heads", 0))
         self.pixel_mlp = heads.PixelMLP(c.heads.pixel_hidden, c.descriptor_dim, c.heads.num_freqs)
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
+        if c.point.get("view_image", False):  # weight of the rendered view's features in the point descriptor
+            self.view_image_scale = self.param("view_image_scale", nn.initializers.ones, ())
 
     @property
     def stride(self) -> int:
@@ -171,14 +153,24 @@ class EP2PLoc(nn.Module):
 
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
                       view_pose: jax.Array | None = None, view_K: jax.Array | None = None) -> PointEncoding:
-        view = None
-        if self.config.point.get("view_features", False):
-            if view_pose is None or view_K is None:
-                raise ValueError("model.point.view_features needs the submap's own camera (view_pose f32[4, 4] "
-                                 "T_cw and view_K f32[3, 3], in the frame of the points)")
-            view = view_features(points, valid, view_pose, view_K, tuple(self.config.image_hw))
-        point_desc, aux = self.point_encoder(points, valid, colours if self.config.point.get("colour_features") else None,
-                                             view)
+        point_config, image_hw = self.config.point, tuple(self.config.image_hw)
+        wants_view = point_config.get("view_features", False) or point_config.get("view_image", False)
+        if wants_view and (view_pose is None or view_K is None):
+            raise ValueError("model.point.view_features / view_image need the submap's own camera (view_pose "
+                             "f32[4, 4] T_cw and view_K f32[3, 3], in the frame of the points)")
+        features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.get("view_features") else None
+        point_desc, aux = self.point_encoder(points, valid, colours if point_config.get("colour_features") else None,
+                                             features)
+        if point_config.get("view_image", False):
+            if colours is None:
+                raise ValueError("model.point.view_image renders the submap's colours: pass colours f32[M, 3]")
+            # the submap rendered into its own view, through the image encoder (shared weights), read
+            # at each point's projection there: a siamese cue, similar content gives similar features
+            rendered = view.render_view(points, aux["point_valid"], colours, view_pose, view_K, image_hw)
+            grid = self.image_encoder(rendered).reshape(*self.patch_grid(image_hw), -1)
+            uv, _ = view.project(points, view_pose, view_K)
+            sampled = view.sample_grid(grid, uv, self.stride)
+            point_desc = l2_normalize(point_desc + self.view_image_scale * sampled) * aux["point_valid"][:, None]
         global_desc = self.point_vlad(point_desc, aux["point_valid"])
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
                              aux["num_dropped_points"], aux["num_dropped_voxels"])

@@ -1,0 +1,89 @@
+"""The submap's own (database) view, as model input: where each point lies in it (`view_features`),
+the submap's colours rendered into it (`render_view`), and image features read at the points
+(`sample_grid`). No parameters; ours (the paper's points carry only xyz)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ep2p_jax.models import heads
+
+VIEW_FREQS = 3  # sine-cosine frequencies of the database-image position (`view_features`)
+VIEW_FEATURES = 4 * VIEW_FREQS + 3
+
+
+def project(points: jax.Array, pose_cw: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(uv f32[M, 2] pixels, depth f32[M]) of points f32[M, 3] under T_cw; depth floored at 1 cm for the division."""
+    camera = points @ pose_cw[:3, :3].T + pose_cw[:3, 3]
+    safe = jnp.maximum(camera[:, 2], 1e-2)
+    uv = jnp.stack([K[0, 0] * camera[:, 0] / safe + K[0, 2], K[1, 1] * camera[:, 1] / safe + K[1, 2]], -1)
+    return uv, camera[:, 2]
+
+
+def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array,
+                  image_hw: tuple[int, int]) -> jax.Array:
+    """Where each point lies in the submap's own (database) image: f32[M, VIEW_FEATURES] (0 where not valid).
+
+    points f32[M, 3] and pose_cw f32[4, 4] (T_cw of the database camera) in one frame, K f32[3, 3] at
+    the model's image size. Features: [u, v, d] with u, v the projection scaled to [-1, 1] over the
+    image (clipped to [-2, 2]) and d = depth / 10 m (clipped to [0, 2]), then sin / cos of pi 2^f (u, v)
+    for f < VIEW_FREQS (heads.positional_encoding). The database view a submap was cut from is known,
+    and a query that retrieves it sees much of the same scene from near that pose, so the point's
+    place in that view is a prior on its patch.
+    """
+    h, w = image_hw
+    uv, depth = project(points, pose_cw, K)
+    scaled = jnp.clip(jnp.stack([(2.0 * uv[:, 0] + 1.0) / w - 1.0, (2.0 * uv[:, 1] + 1.0) / h - 1.0], -1), -2.0, 2.0)
+    d = jnp.clip(depth / 10.0, 0.0, 2.0)[:, None]
+    return jnp.concatenate([scaled, d, heads.positional_encoding(scaled, VIEW_FREQS)], -1) * valid[:, None]
+
+
+def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw: jax.Array, K: jax.Array,
+                image_hw: tuple[int, int], cell: int = 4, fill_rounds: int = 4) -> jax.Array:
+    """The submap's colours seen from its own camera: f32[H, W, 3] in [-1, 1] like the images.
+
+    Rendered at 1 / cell resolution: each cell takes the colour of its nearest point (depth > 5 cm);
+    then `fill_rounds` times every empty cell with filled 3 x 3 neighbours takes their mean; cells
+    still empty are 0 (mid grey); upsampled to the image size by repetition. points f32[M, 3],
+    valid bool[M], colours f32[M, 3] in [-1, 1], pose_cw / K as `view_features`.
+    """
+    h, w = image_hw
+    rows, cols = -(-h // cell), -(-w // cell)
+    uv, depth = project(points, pose_cw, K)
+    index = jnp.floor((uv + 0.5) / cell).astype(jnp.int32)
+    ok = valid & (depth > 0.05) & (index[:, 0] >= 0) & (index[:, 0] < cols) & (index[:, 1] >= 0) & (index[:, 1] < rows)
+    flat = jnp.where(ok, index[:, 1] * cols + index[:, 0], rows * cols)  # rows * cols = a dump slot
+    nearest = jnp.full((rows * cols + 1,), jnp.inf).at[flat].min(jnp.where(ok, depth, jnp.inf))
+    winner = ok & (depth <= nearest[flat])
+    slot = jnp.where(winner, flat, rows * cols)
+    image = jnp.zeros((rows * cols + 1, 3)).at[slot].set(colours)[:-1].reshape(rows, cols, 3)
+    filled = jnp.zeros((rows * cols + 1,), bool).at[slot].set(True)[:-1].reshape(rows, cols)
+    for _ in range(fill_rounds):
+        weights = filled.astype(image.dtype)
+        total = _box3(image * weights[..., None])
+        count = _box3(weights[..., None])[..., 0]
+        new = ~filled & (count > 0)
+        image = jnp.where(new[..., None], total / jnp.maximum(count, 1.0)[..., None], image)
+        filled = filled | new
+    image = jnp.where(filled[..., None], image, 0.0)
+    return jnp.repeat(jnp.repeat(image, cell, axis=0), cell, axis=1)[:h, :w]
+
+
+def _box3(x: jax.Array) -> jax.Array:
+    """Sum over each 3 x 3 neighbourhood of f[R, C, K] (zeros outside)."""
+    padded = jnp.pad(x, ((1, 1), (1, 1), (0, 0)))
+    rows, cols = x.shape[:2]
+    return sum(padded[dy:dy + rows, dx:dx + cols] for dy in range(3) for dx in range(3))
+
+
+def sample_grid(grid: jax.Array, uv: jax.Array, stride: int) -> jax.Array:
+    """Bilinear read of a patch grid f[Ph, Pw, D] (patch centres at c * stride + (stride - 1) / 2 px)
+    at pixel positions uv f[M, 2] (clamped to the outer centres): f[M, D]."""
+    ph, pw = grid.shape[:2]
+    x = jnp.clip((uv[:, 0] - (stride - 1) / 2.0) / stride, 0.0, pw - 1.0)
+    y = jnp.clip((uv[:, 1] - (stride - 1) / 2.0) / stride, 0.0, ph - 1.0)
+    x0, y0 = jnp.floor(x).astype(jnp.int32), jnp.floor(y).astype(jnp.int32)
+    x1, y1 = jnp.minimum(x0 + 1, pw - 1), jnp.minimum(y0 + 1, ph - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    return ((1 - fy) * ((1 - fx) * grid[y0, x0] + fx * grid[y0, x1]) + fy * ((1 - fx) * grid[y1, x0] + fx * grid[y1, x1]))

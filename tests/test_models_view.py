@@ -1,0 +1,94 @@
+"""The submap's own view as model input (models/view.py) against brute-force NumPy references."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ep2p_jax.models import configs, view
+from ep2p_jax.models.ep2p import EP2PLoc
+
+K = np.array([[40.0, 0.0, 31.5], [0.0, 40.0, 31.5], [0.0, 0.0, 1.0]], np.float32)
+POSE = np.eye(4, dtype=np.float32)
+POSE[2, 3] = 4.0
+
+
+def _cloud(seed=0, count=700):
+    rng = np.random.default_rng(seed)
+    points = np.stack([rng.uniform(-3, 3, count), rng.uniform(-3, 3, count), rng.uniform(-3.5, 3, count)], -1)
+    return points.astype(np.float32), rng.uniform(-1, 1, (count, 3)).astype(np.float32), rng.random(count) > 0.1
+
+
+def _render_reference(points, valid, colours, pose, K, image_hw, cell, fill_rounds):
+    """Loops: nearest valid point (depth > 5 cm) per cell, then rounds of hole filling, then repetition."""
+    h, w = image_hw
+    rows, cols = -(-h // cell), -(-w // cell)
+    camera = points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    image, best = np.zeros((rows, cols, 3)), np.full((rows, cols), np.inf)
+    for p, c, ok in zip(camera, colours, valid):
+        if not ok or p[2] <= 0.05:
+            continue
+        u, v = K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
+        i, j = int(np.floor((v + 0.5) / cell)), int(np.floor((u + 0.5) / cell))
+        if 0 <= i < rows and 0 <= j < cols and p[2] < best[i, j]:
+            best[i, j], image[i, j] = p[2], c
+    filled = np.isfinite(best)
+    for _ in range(fill_rounds):
+        new_image, new_filled = image.copy(), filled.copy()
+        for i in range(rows):
+            for j in range(cols):
+                if filled[i, j]:
+                    continue
+                around = [(a, b) for a in range(i - 1, i + 2) for b in range(j - 1, j + 2)
+                          if 0 <= a < rows and 0 <= b < cols and filled[a, b]]
+                if around:
+                    new_image[i, j] = np.mean([image[a, b] for a, b in around], axis=0)
+                    new_filled[i, j] = True
+        image, filled = new_image, new_filled
+    image[~filled] = 0.0
+    return np.repeat(np.repeat(image, cell, 0), cell, 1)[:h, :w]
+
+
+def test_render_view_matches_a_loop_reference():
+    points, colours, valid = _cloud()
+    got = np.asarray(jax.jit(lambda *a: view.render_view(*a, image_hw=(64, 64), cell=4, fill_rounds=2))(
+        points, valid, colours, POSE, K))
+    expected = _render_reference(points, valid, colours, POSE, K, (64, 64), 4, 2)
+    assert got.shape == (64, 64, 3)
+    assert (np.abs(expected).sum(-1) > 0).mean() > 0.5  # mostly covered, with holes filled
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+def test_sample_grid_is_bilinear_between_patch_centres():
+    rng = np.random.default_rng(1)
+    grid = rng.normal(size=(4, 5, 3)).astype(np.float32)
+    stride = 16
+    uv = np.array([[7.5, 7.5], [23.5, 7.5], [15.5, 23.5], [-10.0, 100.0], [40.25, 31.0]], np.float32)
+    got = np.asarray(view.sample_grid(jnp.asarray(grid), jnp.asarray(uv), stride))
+    expected = []
+    for u, v in uv:
+        x = np.clip((u - 7.5) / 16, 0, 4)
+        y = np.clip((v - 7.5) / 16, 0, 3)
+        x0, y0 = int(x), int(y)
+        x1, y1 = min(x0 + 1, 4), min(y0 + 1, 3)
+        fx, fy = x - x0, y - y0
+        expected.append((1 - fy) * ((1 - fx) * grid[y0, x0] + fx * grid[y0, x1])
+                        + fy * ((1 - fx) * grid[y1, x0] + fx * grid[y1, x1]))
+    np.testing.assert_allclose(got, np.array(expected), atol=1e-5)
+    np.testing.assert_allclose(got[0], grid[0, 0], atol=1e-6)  # at a centre: that patch
+    np.testing.assert_allclose(got[2], 0.5 * (grid[1, 0] + grid[1, 1]), atol=1e-6)  # half-way
+
+
+def test_view_image_descriptors_see_the_rendered_colours():
+    """model.point.view_image: the point descriptors change with the submap's colours through the
+    rendering even without colour_features, and the mix weight starts at 1."""
+    config = configs.tiny()
+    config.point.view_image = True
+    model = EP2PLoc(config)
+    params = model.init_params(jax.random.key(0))
+    assert float(params["params"]["view_image_scale"]) == 1.0
+    points, colours, _ = _cloud(2, config.point_budget)
+    valid = jnp.ones(config.point_budget, bool)
+    encode = jax.jit(lambda p, c: model.apply(p, points, valid, c, POSE, K, method=EP2PLoc.encode_points).point_desc)
+    first, second = np.asarray(encode(params, colours)), np.asarray(encode(params, -colours))
+    assert np.abs(first - second).max() > 1e-2
+    np.testing.assert_allclose(np.linalg.norm(first, axis=-1), 1.0, atol=1e-4)
