@@ -35,12 +35,12 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def probe(config, workdir: str, step: int | None) -> dict:
     """Held-out pair metrics of one checkpoint (see the module docstring)."""
     from ep2p_jax import database as database_lib
-    from ep2p_jax import evaluate, train
+    from ep2p_jax import evaluate
     from ep2p_jax import localize as localize_lib
-    from ep2p_jax.data import benchmark
+    from ep2p_jax.data import areas, benchmark
     from ep2p_jax.models.ep2p import EP2PLoc
 
-    _, test_areas = train.resolve_areas(config)
+    _, test_areas = areas.resolve_areas(config)
     params, step = localize_lib.restore_params(workdir, config, step)
     db = database_lib.concatenate([database_lib.build_database(config, params, area, checkpoint_step=step,
                                                                progress=False) for area in test_areas])

@@ -14,12 +14,12 @@ def _baseline_pairs(config, workdir: str, step: int | None = None, with_valid: b
     import jax
 
     from ep2p_jax import database as database_lib
-    from ep2p_jax import evaluate, train
+    from ep2p_jax import evaluate
     from ep2p_jax import localize as localize_lib
-    from ep2p_jax.data import batching, benchmark
+    from ep2p_jax.data import areas, batching, benchmark
     from ep2p_jax.models.ep2p import EP2PLoc
 
-    _, test_areas = train.resolve_areas(config)
+    _, test_areas = areas.resolve_areas(config)
     if len(test_areas) != 1:
         raise ValueError("the no-learning baselines handle one test area")
     params, step = localize_lib.restore_params(workdir, config, step)

@@ -214,10 +214,10 @@ def _check_model_matches_workdir(config: ml_collections.ConfigDict, workdir: str
 
 def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True) -> dict:
     """Evaluate the latest checkpoint of `workdir` on every test query; returns results.json's dict."""
-    from ep2p_jax import train  # area resolution is the trainer's (benchmark.json roles)
+    from ep2p_jax.data import areas  # the config's areas or benchmark.json's roles
 
     _check_model_matches_workdir(config, workdir)
-    train_areas, test_areas = train.resolve_areas(config)
+    train_areas, test_areas = areas.resolve_areas(config)
     with config.unlocked():
         config.data.train_areas, config.data.test_areas = train_areas, test_areas
     if not test_areas:

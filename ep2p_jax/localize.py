@@ -313,17 +313,17 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
 
 def restore_params(workdir: str, config: ml_collections.ConfigDict, step: int | None = None):
     """(params, step) of the latest checkpoint in workdir, or of `step` (no optimizer state is compiled)."""
-    from ep2p_jax import train  # the checkpoint layout is the trainer's
+    from ep2p_jax import checkpoints, train_state  # the workdir layout and the state checkpoints hold
 
     if not os.path.isdir(os.path.join(workdir, "checkpoints")):  # read-only: never create the folder
         raise FileNotFoundError(f"no checkpoint in {os.path.join(workdir, 'checkpoints')}: train first with "
                                 f"`python -m ep2p_jax.train CONFIG --workdir {workdir}`")
-    manager = train.checkpoint_manager(workdir, config, create=False)
+    manager = checkpoints.checkpoint_manager(workdir, config, create=False)
     if manager.latest_step() is None:
         raise FileNotFoundError(f"no checkpoint in {os.path.join(workdir, 'checkpoints')}: train first with "
                                 f"`python -m ep2p_jax.train CONFIG --workdir {workdir}`")
-    abstract = jax.eval_shape(lambda rng: train.create_state(config, rng)[2], jax.random.PRNGKey(0))
-    state, step = train.restore_latest(manager, abstract, step)
+    abstract = jax.eval_shape(lambda rng: train_state.create_state(config, rng)[2], jax.random.PRNGKey(0))
+    state, step = checkpoints.restore_latest(manager, abstract, step)
     return state["params"], step
 
 

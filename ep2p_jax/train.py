@@ -7,9 +7,7 @@ DIR/loss_curves.png; resumes automatically from the latest checkpoint in DIR.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
-import fcntl
 import json
 import os
 import signal
@@ -30,6 +28,10 @@ from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from ep2p_jax import compile_cache
+from ep2p_jax.checkpoints import (CheckpointMismatchError, MetricsLog, WorkdirBusyError, checkpoint_manager,  # noqa: F401
+                                  config_difference, read_metrics, restore_latest, workdir_lock)
+from ep2p_jax.data.areas import ensure_benchmark, resolve_areas  # noqa: F401 (part of train's API)
+from ep2p_jax.train_state import create_state, learning_rate_schedule, make_optimizer  # noqa: F401
 from ep2p_jax import config as config_lib
 from ep2p_jax import losses
 from ep2p_jax.data import batching
@@ -62,57 +64,7 @@ def make_mesh(num_devices: int) -> jax.sharding.Mesh:
     return jax.sharding.Mesh(np.asarray(chosen), (AXIS,))
 
 
-def resolve_areas(config: ml_collections.ConfigDict) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(train_areas, test_areas) from the config, or from <root>/benchmark.json when empty."""
-    train, test = tuple(config.data.train_areas), tuple(config.data.test_areas)
-    if train and test:
-        return train, test
-    meta_path = os.path.join(config.data.root, "benchmark.json")
-    if not os.path.isfile(meta_path):
-        raise FileNotFoundError(f"data.train_areas/test_areas are empty and {meta_path} does not exist")
-    with open(meta_path, encoding="utf-8") as handle:
-        meta = json.load(handle)
-    # data_prep.synthetic writes "areas": [{"name": ..., "role": "train" | "test"}, ...]
-    areas = meta.get("areas", [])
-    if not isinstance(areas, list) or not all(isinstance(a, dict) and "name" in a for a in areas):
-        raise ValueError(f"{meta_path}: 'areas' must be a list of {{'name', 'role'}} objects")
-    meta_train = tuple(a["name"] for a in areas if a.get("role") == "train")
-    meta_test = tuple(a["name"] for a in areas if a.get("role") == "test")
-    return train or meta_train, test or meta_test
-
-
-def ensure_benchmark(config: ml_collections.ConfigDict) -> None:
-    """The embedded default generates its synthetic benchmark when it is missing; real-data
-    configs fail with the preparation command to run."""
-    root, split_dir = config.data.root, config.data.split_dir
-    if os.path.isdir(os.path.join(root, split_dir)):
-        return
-    if not config.data.synthetic_preset:
-        hint = f"; prepare it with: {config.data.prepare_command}" if config.data.prepare_command else ""
-        raise FileNotFoundError(f"benchmark not found: {os.path.join(root, split_dir)} does not exist{hint}")
-    from data_prep import synthetic  # only the embedded default reaches back to generation
-
-    print(f"generating the synthetic benchmark (preset {config.data.synthetic_preset}) in {root}", flush=True)
-    synthetic.generate(root, config.data.synthetic_preset, config.seed, None, False)
-
-
 # ---------------------------------------------------------------------------- model, optimizer
-
-
-def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-    """Adam lr 1e-4 divided by 10 at each of train.lr_decay_steps (paper section 4.3), after a
-    linear warm-up over the first train.warmup_steps (ours; 0 = none)."""
-    decayed = optax.piecewise_constant_schedule(
-        config.train.learning_rate, {int(step): 0.1 for step in config.train.lr_decay_steps})
-    warmup = int(config.train.warmup_steps)
-    if warmup <= 0:
-        return decayed
-    return lambda step: decayed(step) * jnp.minimum(1.0, (step + 1.0) / warmup)
-
-
-def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
-    """Adam (paper section 4.3); gradients are sanitised and clipped in the step (`clean_gradients`)."""
-    return optax.adam(learning_rate_schedule(config))
 
 
 def safe_global_norm(tree) -> jax.Array:
@@ -136,26 +88,6 @@ def clean_gradients(grads, clip_norm: float):
         factor = jnp.minimum(1.0, clip_norm / jnp.maximum(norm, 1e-30))
         grads = jax.tree_util.tree_map(lambda g: g * factor, grads)
     return grads, norm, nonfinite.astype(jnp.float32)
-
-
-def create_state(config: ml_collections.ConfigDict, rng: jax.Array) -> tuple[EP2PLoc, optax.GradientTransformation, dict]:
-    """Model, optimizer and the initial state {step, params, opt_state} (jitted init, cached).
-
-    The optimizer state is over the flat parameter vector (see `make_train_step`).
-    """
-    model = EP2PLoc(config.model)
-    optimizer = make_optimizer(config)
-    key = ("init", config_lib.to_json(config.model), config.train.learning_rate, tuple(config.train.lr_decay_steps),
-           config.train.warmup_steps,
-           config.train.grad_clip_norm)
-    if key not in _COMPILED:
-        def init(rng):
-            params = model.init_params(rng)
-            return {"step": jnp.zeros((), jnp.int32), "params": params,
-                    "opt_state": optimizer.init(ravel_pytree(params)[0]),
-                    "kl_norm_ema": jnp.zeros((), jnp.float32)}  # losses.kl_normaliser
-        _COMPILED[key] = jax.jit(init)
-    return model, optimizer, _COMPILED[key](rng)
 
 
 # ---------------------------------------------------------------------------- the update step
@@ -265,117 +197,6 @@ def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
 # ---------------------------------------------------------------------------- checkpoints, logs
 
 
-def checkpoint_manager(workdir: str, config: ml_collections.ConfigDict, create: bool = True) -> ocp.CheckpointManager:
-    """The workdir's orbax manager; create=False for read-only commands (nothing is made on disk)."""
-    options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=create)
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, "checkpoints")), options=options)
-
-
-def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None = None,
-                   set_aside: bool = False) -> tuple[dict, int]:
-    """(state, step) from the latest checkpoint (or the given step's), or the given state and 0.
-
-    Without a given step, a latest checkpoint that does not restore while an earlier one does (a
-    crash or a full disk during the save) is skipped with a warning; `set_aside` (training) renames it
-    to `corrupt-<step>` so that the resumed run can save that step again (nothing is deleted). When no
-    checkpoint restores, the latest's error is raised as CheckpointMismatchError."""
-    if step is not None and step not in manager.all_steps():
-        raise FileNotFoundError(f"no checkpoint of step {step} in {manager.directory} (kept: {sorted(manager.all_steps())})")
-    candidates = sorted(manager.all_steps(), reverse=True) if step is None else [step]
-    if not candidates:
-        return state, 0
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
-    first_error, unreadable = None, []
-    for candidate in candidates:
-        try:
-            restored = manager.restore(candidate, args=ocp.args.StandardRestore(abstract))
-        except Exception as error:  # noqa: BLE001 (orbax / TensorStore raise many kinds)
-            first_error = first_error or error
-            unreadable.append(candidate)
-            continue
-        for bad in unreadable:
-            print(f"warning: checkpoint {bad} in {manager.directory} does not restore ({str(first_error)[:200]}); "
-                  f"using checkpoint {candidate}" + (f" and keeping the unreadable one as corrupt-{bad}"
-                                                     if set_aside else ""), file=sys.stderr)
-            if set_aside:
-                os.replace(os.path.join(manager.directory, str(bad)), os.path.join(manager.directory, f"corrupt-{bad}"))
-        if unreadable and set_aside:
-            manager.reload()
-        return restored, int(candidate)
-    raise CheckpointMismatchError(
-        f"checkpoint {candidates[0]} in {manager.directory} does not match this config's model and trainer state "
-        f"(written by another model config or an older version of ep2p_jax): use a new --workdir, or the "
-        f"config it was trained with. orbax: {str(first_error)[:300]}")
-
-
-def _config_difference(config_path: str, config: ml_collections.ConfigDict) -> str:
-    """' Keys that differ from <workdir>/config.json: ...' (empty when there is none to compare)."""
-    try:
-        with open(config_path, encoding="utf-8") as handle:
-            old = json.load(handle)
-    except (OSError, ValueError):
-        return ""
-    new = json.loads(config_lib.to_json(config))
-    keys = [k for k in config_lib.differing_keys(old, new) if not k.startswith("eval.")]
-    if not keys:
-        return ""
-    old_flat, new_flat = config_lib.flat_items(old), config_lib.flat_items(new)
-    shown = ", ".join(f"{k} ({old_flat.get(k, 'absent')!r} -> {new_flat.get(k, 'absent')!r})" for k in keys[:8])
-    return f" Keys that differ from {config_path}: {shown}" + (f" and {len(keys) - 8} more" if len(keys) > 8 else "")
-
-
-class CheckpointMismatchError(ValueError):
-    """The workdir's checkpoint has another parameter / state structure than the config's."""
-
-
-class MetricsLog:
-    """DIR/metrics.jsonl, one JSON object per logged step; entries past a resumed step are dropped,
-    and so is a torn line (a crash or a full disk mid-write), with a warning."""
-
-    def __init__(self, path: str, resume_step: int):
-        self.path = path
-        kept = [json.dumps(r) + "\n" for r in _read_jsonl(path) if r["step"] <= resume_step]
-        tmp = f"{path}.tmp"
-        with open(tmp, "w", encoding="utf-8") as handle:
-            handle.writelines(kept)
-        os.replace(tmp, path)
-        self.handle = open(path, "a", encoding="utf-8")
-
-    def write(self, record: dict) -> None:
-        self.handle.write(json.dumps(record) + "\n")
-        self.handle.flush()
-
-    def close(self) -> None:
-        self.handle.close()
-
-
-def read_metrics(workdir: str) -> list[dict]:
-    return _read_jsonl(os.path.join(workdir, "metrics.jsonl"))
-
-
-def _read_jsonl(path: str) -> list[dict]:
-    """The records of a metrics.jsonl; lines that do not parse (a torn write) are skipped with a warning."""
-    if not os.path.isfile(path):
-        return []
-    records, torn = [], 0
-    with open(path, encoding="utf-8", errors="replace") as handle:
-        for line in handle:
-            if not line.strip():
-                continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                torn += 1
-                continue
-            if isinstance(record, dict) and "step" in record:
-                records.append(record)
-            else:
-                torn += 1
-    if torn:
-        print(f"warning: {path}: skipped {torn} unreadable line(s) (a torn write?)", file=sys.stderr)
-    return records
-
-
 def _running_median(values: np.ndarray, window: int) -> np.ndarray:
     """Median of the last `window` values at each position (NaN-aware)."""
     def median(chunk):
@@ -456,34 +277,6 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         return _train_locked(config, workdir, progress)
 
 
-class WorkdirBusyError(ValueError):
-    """Another process trains in this workdir."""
-
-
-@contextlib.contextmanager
-def workdir_lock(workdir: str):
-    """An exclusive lock on <workdir>/.lock (flock: released when the process ends, however it ends)."""
-    path = os.path.join(workdir, ".lock")
-    handle = open(path, "a+", encoding="utf-8")
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        handle.seek(0)
-        holder = handle.read().strip() or "unknown"
-        handle.close()
-        raise WorkdirBusyError(f"workdir {workdir} is in use by another training run (process {holder}): wait for it "
-                               f"to finish or pass another --workdir") from None
-    try:
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        yield
-    finally:
-        fcntl.flock(handle, fcntl.LOCK_UN)
-        handle.close()
-
-
 def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: bool) -> dict:
     ensure_benchmark(config)
     train_areas, test_areas = resolve_areas(config)
@@ -515,7 +308,7 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
     try:
         state, start_step = restore_latest(manager, state, set_aside=True)
     except CheckpointMismatchError as error:
-        raise CheckpointMismatchError(f"{error}{_config_difference(config_path, config)}") from None
+        raise CheckpointMismatchError(f"{error}{config_difference(config_path, config)}") from None
     if start_step > config.train.num_steps:
         raise ValueError(f"{workdir} holds a checkpoint at step {start_step}, beyond train.num_steps = "
                          f"{config.train.num_steps}: pass --config.train.num_steps={start_step} or more to continue "

@@ -135,9 +135,15 @@ def test_bad_submaps(tmp_path):
     with pytest.raises(benchmark.BenchmarkFormatError, match=r"expected a float array \[M, 3\]"):
         benchmark.load_submap(tmp_path / "flat.npy")
     np.save(tmp_path / "empty.npy", np.zeros((0, 3)))
-    with pytest.raises(benchmark.BenchmarkFormatError, match="no points"):
+    with pytest.raises(benchmark.BenchmarkFormatError, match="0 points, at least 4 needed"):
         benchmark.load_submap(tmp_path / "empty.npy")
-    np.save(tmp_path / "nan.npy", np.array([[0.0, np.nan, 1.0], [0.0, 0.0, 1.0]]))
+    np.save(tmp_path / "three.npy", np.eye(3))
+    with pytest.raises(benchmark.BenchmarkFormatError, match="three.npy: 3 points, at least 4 needed"):
+        benchmark.load_submap(tmp_path / "three.npy")
+    np.save(tmp_path / "same.npy", np.ones((50, 3)))
+    with pytest.raises(benchmark.BenchmarkFormatError, match="same.npy: all 50 points are identical"):
+        benchmark.load_submap(tmp_path / "same.npy")
+    np.save(tmp_path / "nan.npy", np.array([[0.0, np.nan, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]))
     with pytest.raises(benchmark.BenchmarkFormatError, match="1 points are not finite"):
         benchmark.load_submap(tmp_path / "nan.npy")
     np.zeros(7).tofile(tmp_path / "odd.bin")

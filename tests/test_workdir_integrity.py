@@ -112,3 +112,15 @@ def test_config_file_and_override_errors_are_one_line(tmp_path, capsys, name, te
 def test_an_integral_float_for_an_int_key_is_accepted():
     config = config_lib.apply_overrides(config_lib.base_config("tiny"), ["train.num_steps=20.0"])
     assert config.train.num_steps == 20 and isinstance(config.train.num_steps, int)
+
+
+def test_read_side_modules_do_not_import_the_trainer():
+    """One-way imports (issue #16): evaluation, localization and the database read a workdir through
+    checkpoints / train_state / data.areas, never through train (which imports evaluate for its hook)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import ep2p_jax.evaluate, ep2p_jax.localize, ep2p_jax.database, ep2p_jax.checkpoints, "
+            "ep2p_jax.train_state, ep2p_jax.data.areas; print('ep2p_jax.train' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

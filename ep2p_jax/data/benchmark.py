@@ -162,6 +162,9 @@ def load_image(
     return image, K_out
 
 
+MIN_SUBMAP_POINTS = 4  # a submap must constrain a pose (PnP needs 4 points); preparations write thousands
+
+
 def load_submap(path: str | os.PathLike) -> np.ndarray:
     """Submap points f64[M, 3] (world, not centred) from .npy or the official float64 .bin."""
     path = os.fspath(path)
@@ -183,11 +186,16 @@ def load_submap(path: str | os.PathLike) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.floating):
         raise BenchmarkFormatError(
             f"submap {path}: expected a float array [M, 3], got {points.dtype}{list(points.shape)}")
-    if points.shape[0] == 0:
-        raise BenchmarkFormatError(f"submap {path}: no points")
+    if points.shape[0] < MIN_SUBMAP_POINTS:
+        raise BenchmarkFormatError(
+            f"submap {path}: {points.shape[0]} points, at least {MIN_SUBMAP_POINTS} needed (the data preparations "
+            f"write thousands): re-prepare the benchmark or drop this view from the split files")
     if not np.all(np.isfinite(points)):
         raise BenchmarkFormatError(
             f"submap {path}: {int((~np.isfinite(points)).any(axis=1).sum())} points are not finite")
+    if not np.any(np.ptp(points, axis=0) > 0):
+        raise BenchmarkFormatError(f"submap {path}: all {points.shape[0]} points are identical: re-prepare the "
+                                   f"benchmark or drop this view from the split files")
     return points.astype(np.float64, copy=False)
 
 

@@ -1,0 +1,52 @@
+"""The trainer state: model, Adam with the paper's schedule, and the initial
+{step, params, opt_state, kl_norm_ema} (what checkpoints hold; `localize` restores its params)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from jax.flatten_util import ravel_pytree
+
+from ep2p_jax import config as config_lib
+from ep2p_jax.models.ep2p import EP2PLoc
+
+# jitted initialisers by (model, optimizer) settings: tests and sweeps create states many times
+_COMPILED: dict = {}
+
+
+def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
+    """Adam lr 1e-4 divided by 10 at each of train.lr_decay_steps (paper section 4.3), after a
+    linear warm-up over the first train.warmup_steps (ours; 0 = none)."""
+    decayed = optax.piecewise_constant_schedule(
+        config.train.learning_rate, {int(step): 0.1 for step in config.train.lr_decay_steps})
+    warmup = int(config.train.warmup_steps)
+    if warmup <= 0:
+        return decayed
+    return lambda step: decayed(step) * jnp.minimum(1.0, (step + 1.0) / warmup)
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+    """Adam (paper section 4.3); gradients are sanitised and clipped in the step (`clean_gradients`)."""
+    return optax.adam(learning_rate_schedule(config))
+
+
+def create_state(config: ml_collections.ConfigDict, rng: jax.Array) -> tuple[EP2PLoc, optax.GradientTransformation, dict]:
+    """Model, optimizer and the initial state {step, params, opt_state} (jitted init, cached).
+
+    The optimizer state is over the flat parameter vector (see `make_train_step`).
+    """
+    model = EP2PLoc(config.model)
+    optimizer = make_optimizer(config)
+    key = ("init", config_lib.to_json(config.model), config.train.learning_rate, tuple(config.train.lr_decay_steps),
+           config.train.warmup_steps,
+           config.train.grad_clip_norm)
+    if key not in _COMPILED:
+        def init(rng):
+            params = model.init_params(rng)
+            return {"step": jnp.zeros((), jnp.int32), "params": params,
+                    "opt_state": optimizer.init(ravel_pytree(params)[0]),
+                    "kl_norm_ema": jnp.zeros((), jnp.float32)}  # losses.kl_normaliser
+        _COMPILED[key] = jax.jit(init)
+    return model, optimizer, _COMPILED[key](rng)
