@@ -165,7 +165,7 @@ def test_load_localize_and_the_command_line(reference_run, setup, tmp_path, caps
     assert "cannot read image" in capsys.readouterr().err
     assert bool(printed["success"]) <= (printed["inliers"] >= localize.MIN_SUCCESS_INLIERS)
     for bad in ("0,50,31.5,31.5", "-50,50,31.5,31.5", "nan,50,31.5,31.5", "50,inf,31.5,31.5", "50,50,31.5", "a,b,c,d"):
-        assert localize.main(["--workdir", str(workdir), "--image", entry.image_path, "--intrinsics", bad]) == 2
+        assert localize.main(["--workdir", str(workdir), "--image", entry.image_path, f"--intrinsics={bad}"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: --intrinsics must be four finite numbers"), (bad, err)
     (workdir / "config.json").write_text('{"data": ')  # a torn config.json: one line, exit 1

@@ -145,7 +145,7 @@ def test_view_features_need_the_submap_camera():
     model = EP2PLoc(config)
     image, points, valid = model.dummy_inputs()
     params = model.init_params(jax.random.key(0))
-    with pytest.raises(ValueError, match="view_features needs the submap's own camera"):
+    with pytest.raises(ValueError, match="need the submap's own camera"):
         model.apply(params, points, valid, method=EP2PLoc.encode_points)
     pose = jnp.eye(4).at[2, 3].set(4.0)
     moved = pose.at[0, 3].set(1.0)  # the same points seen from another database camera
