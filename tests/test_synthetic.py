@@ -172,8 +172,11 @@ def test_generation_is_deterministic_and_seed_sensitive(tiny, tmp_path):
 
 def test_interrupted_run_leaves_no_partial_files(tmp_path):
     out = tmp_path / "interrupted"
+    # SIGINT back to its default in the child: a test run started in the background (`nohup ... &`)
+    # inherits SIGINT ignored, and Python then never turns Ctrl-C into KeyboardInterrupt
     process = subprocess.Popen([sys.executable, "-m", "data_prep.synthetic", "--out", str(out), "--preset", "tiny"],
-                               cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                               cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 30
     while time.time() < deadline and len(list(out.rglob("*.png"))) < 6 and process.poll() is None:
         time.sleep(0.05)
