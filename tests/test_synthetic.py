@@ -172,11 +172,14 @@ def test_generation_is_deterministic_and_seed_sensitive(tiny, tmp_path):
 
 def test_interrupted_run_leaves_no_partial_files(tmp_path):
     out = tmp_path / "interrupted"
-    # SIGINT back to its default in the child: a test run started in the background (`nohup ... &`)
-    # inherits SIGINT ignored, and Python then never turns Ctrl-C into KeyboardInterrupt
-    process = subprocess.Popen([sys.executable, "-m", "data_prep.synthetic", "--out", str(out), "--preset", "tiny"],
-                               cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # Ctrl-C handling restored in the child before the generator runs: a test run started in the
+    # background (`nohup ... &`) inherits SIGINT ignored, and Python then never raises KeyboardInterrupt
+    # (a preexec_fn would do it too, but forks a multithreaded JAX process)
+    launcher = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                "sys.argv = ['data_prep.synthetic'] + sys.argv[1:]; "
+                "runpy.run_module('data_prep.synthetic', run_name='__main__', alter_sys=True)")
+    process = subprocess.Popen([sys.executable, "-c", launcher, "--out", str(out), "--preset", "tiny"],
+                               cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 30
     while time.time() < deadline and len(list(out.rglob("*.png"))) < 6 and process.poll() is None:
         time.sleep(0.05)
