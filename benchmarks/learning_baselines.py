@@ -96,10 +96,10 @@ def pose_prior_baseline(config, workdir: str, step: int | None = None) -> dict:
     rows, cols = np.meshgrid(np.arange(-(-h // g)), np.arange(-(-w // g)), indexing="ij")
     centres = np.stack([cols.reshape(-1) * g + (g - 1) / 2.0, rows.reshape(-1) * g + (g - 1) / 2.0], -1)
     top1 = top5 = counted = 0
+    from ep2p_jax import geometry
+
     for points, inside, label, _, _, pose, K in _baseline_pairs(config, workdir, step):
-        camera = points[inside].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-        depth = camera[:, 2]
-        uv = (camera @ np.asarray(K, np.float64).T)[:, :2] / np.where(depth > 1e-6, depth, 1.0)[:, None]
+        uv, depth = (np.asarray(a, np.float64) for a in geometry.project(points[inside], pose, K))
         uv = np.where(depth[:, None] > 1e-6, uv, np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
         distance = np.linalg.norm(uv[:, None] - centres[None], axis=-1)
         hits = _score(np.argsort(distance, axis=1, kind="stable")[:, :5] + 1, label[inside])
@@ -109,30 +109,16 @@ def pose_prior_baseline(config, workdir: str, step: int | None = None) -> dict:
 
 
 def _render_view(points, valid, colours, pose, K, image_hw, cell: int):
-    """The submap's colours splatted into its own view at 1 / cell resolution, nearest point per cell,
-    holes filled from filled neighbours (4 rounds): (rgb f[H/c, W/c, 3] in [0, 1], filled bool, uv f[M, 2])."""
-    h, w = image_hw
-    rows, cols = h // cell, w // cell
-    camera = points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-    depth = camera[:, 2]
-    uv = (camera @ np.asarray(K, np.float64).T)[:, :2] / np.maximum(depth, 1e-3)[:, None]
-    index = np.floor((uv + 0.5) / cell).astype(int)
-    ok = valid & (depth > 0.05) & (index[:, 0] >= 0) & (index[:, 0] < cols) & (index[:, 1] >= 0) & (index[:, 1] < rows)
-    image, filled = np.zeros((rows, cols, 3)), np.zeros((rows, cols), bool)
-    for i in np.flatnonzero(ok)[np.argsort(-depth[ok], kind="stable")]:  # far first: the nearest stays
-        image[index[i, 1], index[i, 0]] = (colours[i] + 1.0) / 2.0
-        filled[index[i, 1], index[i, 0]] = True
-    for _ in range(4):
-        total, count = np.zeros_like(image), np.zeros((rows, cols))
-        padded, mask = np.pad(image * filled[..., None], ((1, 1), (1, 1), (0, 0))), np.pad(filled, 1)
-        for dy in range(3):
-            for dx in range(3):
-                total += padded[dy:dy + rows, dx:dx + cols]
-                count += mask[dy:dy + rows, dx:dx + cols]
-        new = ~filled & (count > 0)
-        image[new] = total[new] / count[new][:, None]
-        filled |= new
-    return image, filled, uv
+    """`models.view.render_view` at 1 / cell resolution (no repetition): (rgb f[H/c, W/c, 3] in [0, 1],
+    filled bool, uv f[M, 2] the projections in that view)."""
+    from ep2p_jax import geometry
+    from ep2p_jax.models import view
+
+    small = view.render_view(points, valid, colours, pose.astype(np.float32), np.asarray(K, np.float32),
+                             image_hw, cell=cell)[::cell, ::cell]
+    rendered = np.asarray(small, np.float64)
+    uv, _ = geometry.project(points, pose.astype(np.float32), np.asarray(K, np.float32))
+    return (rendered + 1.0) / 2.0, np.abs(rendered).sum(-1) > 0, np.asarray(uv, np.float64)
 
 
 def _best_shift(rendered, filled, query, max_shift=(16, 12)):

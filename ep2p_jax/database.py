@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ep2p_jax import config as config_lib
+from ep2p_jax import geometry
 from ep2p_jax.data import batching, benchmark
 from ep2p_jax.models import ep2p
 from ep2p_jax.models.ep2p import EP2PLoc
@@ -167,7 +168,7 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
             centred, mean = ep2p.centre_points(compact, kept)
             num_kept = jnp.sum(valid).astype(jnp.int32)
         colours = jnp.where(kept[:, None], colours[index], 0.0)
-        view_pose = pose.at[:3, 3].add(pose[:3, :3] @ mean)  # the submap's own camera, centred frame
+        view_pose = geometry.pose_in_frame(pose, mean)  # the submap's own camera, centred frame
         encoding = model.apply(params, centred, kept, colours, view_pose, K, method=EP2PLoc.encode_points)
         return (centred, encoding.point_valid, encoding.point_desc.astype(jnp.float16), encoding.global_desc,
                 mean, num_kept)

@@ -167,6 +167,12 @@ def camera_centre(pose_cw: jax.Array) -> jax.Array:
     return -(jnp.swapaxes(rot, -1, -2) @ pose_cw[..., :3, 3:4])[..., 0]
 
 
+def pose_in_frame(pose_cw: jax.Array, origin: jax.Array) -> jax.Array:
+    """T_cw f[4, 4] of a camera in the frame x' = x - origin (origin f[3] in the pose's frame)."""
+    pose_cw = jnp.asarray(pose_cw)
+    return pose_cw.at[:3, 3].add(pose_cw[:3, :3] @ jnp.asarray(origin, pose_cw.dtype))
+
+
 def project(points: jax.Array, pose: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Pinhole projection of world points into the camera `pose` (T_cw).
 

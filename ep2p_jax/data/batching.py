@@ -336,12 +336,12 @@ def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, oc
                                                            image_hw=image_hw, budget=budget, kernel_size=kernel_size)
     kept_colours = jnp.zeros((budget, 3), jnp.float32) if colours is None else \
         jnp.where(valid[:, None], colours[index], 0.0)
-    pose = pose_gt.at[:3, 3].add(pose_gt[:3, :3] @ mean)
+    pose = geometry.pose_in_frame(pose_gt, mean)
     if occluders is not None:
         occluders = jnp.where(occluders_valid[:, None], occluders - mean, 0.0)
     label, uv = patch_labels(centred, valid, pose, K, image_hw=image_hw, stride=stride, kernel_size=kernel_size,
                              occluders=occluders, occluders_valid=occluders_valid, depth_tolerance=depth_tolerance)
-    view_pose = submap_pose.at[:3, 3].add(submap_pose[:3, :3] @ mean)
+    view_pose = geometry.pose_in_frame(submap_pose, mean)
     return Positives(centred, valid, pose, label, uv, num_kept, kept_colours, view_pose, submap_K)
 
 

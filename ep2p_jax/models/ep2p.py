@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
+from ep2p_jax import geometry
 from ep2p_jax.models import configs, heads, netvlad, point_transformer, swin, view
 from ep2p_jax.models.point_transformer import l2_normalize
 
@@ -168,7 +169,7 @@ class EP2PLoc(nn.Module):
             # at each point's projection there: a siamese cue, similar content gives similar features
             rendered = view.render_view(points, aux["point_valid"], colours, view_pose, view_K, image_hw)
             grid = self.image_encoder(rendered).reshape(*self.patch_grid(image_hw), -1)
-            uv, _ = view.project(points, view_pose, view_K)
+            uv, _ = geometry.project(points, view_pose, view_K)
             sampled = view.sample_grid(grid, uv, self.stride)
             point_desc = l2_normalize(point_desc + self.view_image_scale * sampled) * aux["point_valid"][:, None]
         global_desc = self.point_vlad(point_desc, aux["point_valid"])

@@ -7,18 +7,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ep2p_jax import geometry
 from ep2p_jax.models import heads
 
 VIEW_FREQS = 3  # sine-cosine frequencies of the database-image position (`view_features`)
 VIEW_FEATURES = 4 * VIEW_FREQS + 3
-
-
-def project(points: jax.Array, pose_cw: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(uv f32[M, 2] pixels, depth f32[M]) of points f32[M, 3] under T_cw; depth floored at 1 cm for the division."""
-    camera = points @ pose_cw[:3, :3].T + pose_cw[:3, 3]
-    safe = jnp.maximum(camera[:, 2], 1e-2)
-    uv = jnp.stack([K[0, 0] * camera[:, 0] / safe + K[0, 2], K[1, 1] * camera[:, 1] / safe + K[1, 2]], -1)
-    return uv, camera[:, 2]
 
 
 def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array,
@@ -33,7 +26,7 @@ def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: ja
     place in that view is a prior on its patch.
     """
     h, w = image_hw
-    uv, depth = project(points, pose_cw, K)
+    uv, depth = geometry.project(points, pose_cw, K)
     scaled = jnp.clip(jnp.stack([(2.0 * uv[:, 0] + 1.0) / w - 1.0, (2.0 * uv[:, 1] + 1.0) / h - 1.0], -1), -2.0, 2.0)
     d = jnp.clip(depth / 10.0, 0.0, 2.0)[:, None]
     return jnp.concatenate([scaled, d, heads.positional_encoding(scaled, VIEW_FREQS)], -1) * valid[:, None]
@@ -50,7 +43,7 @@ def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw
     """
     h, w = image_hw
     rows, cols = -(-h // cell), -(-w // cell)
-    uv, depth = project(points, pose_cw, K)
+    uv, depth = geometry.project(points, pose_cw, K)
     index = jnp.floor((uv + 0.5) / cell).astype(jnp.int32)
     ok = valid & (depth > 0.05) & (index[:, 0] >= 0) & (index[:, 0] < cols) & (index[:, 1] >= 0) & (index[:, 1] < rows)
     flat = jnp.where(ok, index[:, 1] * cols + index[:, 0], rows * cols)  # rows * cols = a dump slot
