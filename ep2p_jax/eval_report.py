@@ -26,7 +26,7 @@ VARIANT_LABELS = {"main": "EP2P-Loc (ours)", "no_ipr": "w/o IPR", "epnp_ransac":
                   "registration": "registration (own submap)"}
 
 
-def _atomic_write(path: str, text: str) -> None:
+def atomic_write_text(path: str, text: str) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp.{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as handle:
@@ -36,14 +36,14 @@ def _atomic_write(path: str, text: str) -> None:
 
 def write_variant(out_dir: str, results: dict, rows: list[dict], meta: dict) -> None:
     """results.json (strict JSON: inf/NaN as null), per_query.csv (inf kept), run.json."""
-    _atomic_write(os.path.join(out_dir, RESULTS), json.dumps(metrics.jsonable(results), indent=2, allow_nan=False) + "\n")
-    _atomic_write(os.path.join(out_dir, RUN), json.dumps(metrics.jsonable(meta), indent=2) + "\n")
+    atomic_write_text(os.path.join(out_dir, RESULTS), json.dumps(metrics.jsonable(results), indent=2, allow_nan=False) + "\n")
+    atomic_write_text(os.path.join(out_dir, RUN), json.dumps(metrics.jsonable(meta), indent=2) + "\n")
     buffer = io.StringIO()
     fields = list(rows[0]) + [k for k in ("top1_covers",) if k not in rows[0]]
     writer = csv.DictWriter(buffer, fieldnames=fields, restval="")
     writer.writeheader()
     writer.writerows(rows)
-    _atomic_write(os.path.join(out_dir, PER_QUERY), buffer.getvalue())
+    atomic_write_text(os.path.join(out_dir, PER_QUERY), buffer.getvalue())
 
 
 # ---------------------------------------------------------------------------- results.md
@@ -143,7 +143,7 @@ def markdown(variants: dict) -> str:
 
 def write_markdown(eval_dir: str) -> str:
     text = markdown(read_variants(eval_dir))
-    _atomic_write(os.path.join(eval_dir, "results.md"), text)
+    atomic_write_text(os.path.join(eval_dir, "results.md"), text)
     return text
 
 

@@ -1,5 +1,6 @@
 """`python -m ep2p_jax.evaluate CONFIG --workdir DIR [--ablations] [--config.KEY=VALUE ...]`:
-the paper's metrics on every test query, written to DIR/eval/ (docs/design.md section 8).
+the paper's metrics on every test query, written to DIR/eval/ (docs/design.md section 8), and the
+estimated poses as DIR/eval/poses.txt in the Long-Term Visual Localization format (`pose_files`).
 
 A variant of the settings eval.{pnp, ipr, registration, top_k} other than the default writes to
 DIR/eval/<variant>/ (e.g. `epnp_ransac`, `no_ipr`, `registration`); DIR/eval/results.md puts
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from ep2p_jax import compile_cache
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
-from ep2p_jax import eval_report, geometry, metrics
+from ep2p_jax import eval_report, geometry, metrics, pose_files
 from ep2p_jax import localize as localize_lib
 from ep2p_jax.data import batching, benchmark
 from ep2p_jax.models.ep2p import EP2PLoc
@@ -246,7 +247,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         return out, K, time.perf_counter() - start
 
     run(0, queries[0][1])  # compile outside the timed loop (runtime = loading to pose, warm)
-    rows, poses, Ks, distances = [], [], [], []
+    rows, poses, Ks, distances, reported = [], [], [], [], []
     counts = np.zeros(7, np.int64)  # as _point_accuracies returns
     for index, (area, entry) in enumerate(tqdm(queries, desc=f"evaluate {variant}", disable=not progress)):
         out, K, seconds = run(index, entry)
@@ -254,6 +255,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         retrieved = [int(i) + (index if registration else 0) for i in out.retrieved]
         pose = localize_lib.world_pose_f64(out.pose_local, source.centroid[int(out.retrieved[0])])
         position_err, rotation_err = (float(e) for e in geometry.pose_errors(pose, entry.pose_cw))
+        reported.append(pose_files.reported_pose(pose, source.pose_cw[int(out.retrieved[0])]))
         accuracies = _point_accuracies(out, label_fn, source, entry.pose_cw, K,
                                        benchmark.load_submap(entry.pointcloud_path), config.model.num_points)
         counts += accuracies
@@ -285,6 +287,9 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
             **pairs, "workdir": os.path.abspath(workdir),
             "eval": config.eval.to_dict(), "database_submaps": db.size, "benchmark_root": os.path.abspath(root)}
     eval_report.write_variant(out_dir, results, rows, meta)
+    if not registration:  # registration's only "retrieved" view is the query's own, at its true pose
+        names = pose_files.query_names(root, [(area, entry.image_path) for area, entry in queries])
+        pose_files.write_poses(os.path.join(out_dir, pose_files.POSES), names, reported)
     eval_report.write_plots(out_dir, rows, results, db, queries, config)
     eval_report.write_markdown(os.path.join(workdir, "eval"))
     return results

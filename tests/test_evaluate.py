@@ -68,6 +68,27 @@ def test_per_query_csv_plots_and_markdown(evaluated):
     assert (workdir / "eval" / "database").is_dir()
 
 
+def test_poses_txt_has_every_query_in_the_long_term_visual_localization_format(evaluated, tiny_benchmark):
+    """eval/poses.txt: `name qw qx qy qz tx ty tz` per query in per_query.csv order, name relative to the
+    area's image folder, the scored pose where finite (read back with scipy), else the top-1 view's."""
+    from scipy.spatial.transform import Rotation
+
+    workdir, config, _ = evaluated
+    with open(workdir / "eval" / "per_query.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    lines = [line.split() for line in (workdir / "eval" / "poses.txt").read_text().splitlines()]
+    assert [tokens[0] for tokens in lines] == [row["image"].split("/image/", 1)[1] for row in rows]
+    database_views = [entry for area in config.data.test_areas
+                      for entry in benchmark.read_split(tiny_benchmark, "files", area, "train")]
+    for tokens, row in zip(lines, rows):
+        qw, qx, qy, qz, tx, ty, tz = (float(v) for v in tokens[1:])
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix(), [tx, ty, tz]
+        scored = np.array([float(v) for v in row["pose_cw"].split()]).reshape(4, 4)
+        expected = scored if np.isfinite(scored).all() else database_views[int(row["retrieved"].split()[0])].pose_cw
+        np.testing.assert_allclose(pose, expected, atol=1e-6)
+
+
 def test_registration_variant_is_reported_side_by_side(evaluated):
     workdir, config, _ = evaluated
     variant = evaluate.with_overrides(config, [("eval.registration", True)])
@@ -75,6 +96,7 @@ def test_registration_variant_is_reported_side_by_side(evaluated):
     results = evaluate.evaluate(variant, str(workdir), progress=False)
     stored = json.loads((workdir / "eval" / "registration" / "results.json").read_text())
     assert set(stored) == RESULT_KEYS and stored["global_recall_at_k"]["1"] is None  # no retrieval happens
+    assert not (workdir / "eval" / "registration" / "poses.txt").exists()  # no retrieved view to fall back on
     assert results["num_queries"] == stored["num_queries"]
     text = (workdir / "eval" / "results.md").read_text()
     assert "registration (own submap)" in text and "EP2P-Loc (ours)" in text

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ep2p_jax import database, geometry, localize, metrics
+from ep2p_jax import database, geometry, localize, metrics, pose_files
 from ep2p_jax.data import benchmark
 from _eval_helpers import copy_workdir, trained_model
 
@@ -172,3 +172,41 @@ def test_load_localize_and_the_command_line(reference_run, setup, tmp_path, caps
     assert localize.main(["--workdir", str(workdir), "--image", entry.image_path, "--intrinsics", "50,50,31.5,31.5"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not a readable config" in err[0]
+
+
+def test_image_list_writes_the_poses_file(reference_run, setup, tmp_path, capsys):
+    """--image_list: one `name qw qx qy qz tx ty tz` line per listed image (name as listed), the same
+    pose as --image gives; --build_database builds the missing database; only data/eval overrides."""
+    config, _, db, _ = setup
+    workdir = copy_workdir(reference_run, tmp_path / "run")
+    entries = [entry for entry, _ in _queries(config, 2)]
+    image_root = tmp_path / "images"
+    (image_root / "query").mkdir(parents=True)
+    names = []
+    for index, entry in enumerate(entries):
+        names.append(f"query/{index}.png")
+        (image_root / names[-1]).symlink_to(entry.image_path)
+    K = entries[0].K
+    listing = tmp_path / "list.txt"
+    listing.write_text(f"{names[0]} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n{names[1]}\n")
+    intrinsics = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+    out = tmp_path / "poses.txt"
+    assert localize.main(["--workdir", str(workdir), "--image_list", str(listing), "--image_root", str(image_root),
+                          "--intrinsics", intrinsics, "--out", str(out), "--build_database",
+                          "--config.eval.top_k=4"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["queries"] == 2 and summary["poses"] == str(out)
+    poses = pose_files.read_poses(str(out))
+    assert list(poses) == names
+    assert localize.main(["--workdir", str(workdir), "--image", entries[0].image_path, "--intrinsics", intrinsics]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    single = np.array(printed["pose_cw"], dtype=float)  # null (no pose) -> NaN: the top-1 view's pose instead
+    expected = single if np.isfinite(single).all() else db.pose_cw[printed["retrieved"][0]["index"]]
+    np.testing.assert_allclose(poses[names[0]], expected, atol=1e-6)
+    with pytest.raises(SystemExit):  # the model is the checkpoint's
+        localize.main(["--workdir", str(workdir), "--image_list", str(listing), "--config.model.descriptor_dim=16"])
+    assert "only --config.data.* and --config.eval.*" in capsys.readouterr().err
+    listing.write_text("query/missing.png\n")
+    assert localize.main(["--workdir", str(workdir), "--image_list", str(listing), "--intrinsics", intrinsics]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "image not found" in err[0]
