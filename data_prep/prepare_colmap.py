@@ -427,6 +427,7 @@ def main(argv=None) -> dict:
 
     reconstruction, points, colours = read_model(model_dir)
     views = collect_views(reconstruction, queries, area_of)
+    del reconstruction  # what the jobs need is in `views`: not copied into the forked workers
     check_names(views)
     save_path.mkdir(parents=True, exist_ok=True)
     settings = _settings(args, points)
