@@ -347,8 +347,9 @@ def load_localize(workdir: str, config: ml_collections.ConfigDict | None = None,
     config = config or workdir_config(workdir)
     if not config.data.test_areas:
         raise ValueError(f"{workdir}/config.json lists no data.test_areas: nothing to localize against")
-    for area in config.data.test_areas if not build_database else ():  # fail before restoring the model
-        path = database_lib.expected_path(workdir, config, area)
+    expected = [] if build_database else [(area, database_lib.expected_path(workdir, config, area))
+                                         for area in config.data.test_areas]
+    for area, path in expected:  # fail before restoring the model when a database is missing
         if not os.path.isfile(path):
             raise FileNotFoundError(f"no database for area {area} ({path}): build it with `python -m "
                                     f"ep2p_jax.evaluate CONFIG --workdir {workdir}` or pass --build_database")

@@ -15,20 +15,41 @@ import numpy as np
 from ep2p_jax.eval_report import atomic_write_text
 
 POSES = "poses.txt"  # beside results.json: <workdir>/eval/poses.txt
+# Largest max |R^T R - I| of an estimate still written as a pose (projected onto the nearest
+# rotation): the float32 PnP's converged poses deviate by ~4e-7, its diverged solves by 0.04 to 4
+# (both measured on the tiny run's queries).
+MAX_ROTATION_DEVIATION = 1e-3
 
 
 # ---------------------------------------------------------------------------- rotations
 
 
+def rotation_deviation(rotation: np.ndarray) -> float:
+    """max |R^T R - I| of f[3, 3] (inf when not finite or det <= 0): 0 for a rotation."""
+    R = np.asarray(rotation, np.float64)
+    if not np.isfinite(R).all() or np.linalg.det(R) <= 0:
+        return float("inf")
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation closest to f[3, 3] in the Frobenius norm (polar decomposition by SVD)."""
+    U, _, Vt = np.linalg.svd(np.asarray(matrix, np.float64))
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
 def quaternion_wxyz(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion f64[4] (w, x, y, z), w >= 0, of a rotation matrix f[3, 3].
+    """Unit quaternion f64[4] (w, x, y, z), w >= 0, of a rotation matrix f[3, 3] (a float32
+    estimate is first projected onto the nearest rotation).
 
     Shepperd's method: the largest of (trace, R00, R11, R22) picks the component divided by, so
     no division is by a small number (rotations near 180 degrees included).
     """
     R = np.asarray(rotation, np.float64)
-    if R.shape != (3, 3) or not np.isfinite(R).all():
-        raise ValueError(f"rotation must be a finite [3, 3] matrix, got shape {list(R.shape)}")
+    if R.shape != (3, 3) or rotation_deviation(R) > MAX_ROTATION_DEVIATION:
+        raise ValueError(f"not a rotation matrix (shape {list(R.shape)}, max |R^T R - I| = "
+                         f"{rotation_deviation(R) if R.shape == (3, 3) else float('nan'):.3g})")
+    R = nearest_rotation(R)
     trace = R[0, 0] + R[1, 1] + R[2, 2]
     pick = int(np.argmax([trace, R[0, 0], R[1, 1], R[2, 2]]))
     if pick == 0:
@@ -59,12 +80,14 @@ def rotation_from_quaternion(quaternion_wxyz_: Sequence[float]) -> np.ndarray:
 
 
 def reported_pose(pose_cw: np.ndarray, fallback_cw: np.ndarray) -> np.ndarray:
-    """The pose a poses file gets for one query: the estimate whenever it is finite (converged or
-    not: the pose that results.json scores), else `fallback_cw`, the pose of the top-1 retrieved
-    database image (hloc's fallback: every query gets a line, and a retrieval-only answer beats
-    none). The estimate is NaN when fewer than localize.MIN_CORRESPONDENCES points matched."""
+    """The pose a poses file gets for one query: the estimate whenever it is a pose (finite, a
+    rotation within MAX_ROTATION_DEVIATION; converged or not: what results.json scores), else
+    `fallback_cw`, the pose of the top-1 retrieved database image (hloc's fallback: every query
+    gets a line, and a retrieval-only answer beats none). The estimate is NaN when fewer than
+    localize.MIN_CORRESPONDENCES points matched, and no rotation when the PnP diverged."""
     pose_cw = np.asarray(pose_cw, np.float64)
-    return pose_cw if np.isfinite(pose_cw).all() else np.asarray(fallback_cw, np.float64)
+    usable = np.isfinite(pose_cw[:3, 3]).all() and rotation_deviation(pose_cw[:3, :3]) <= MAX_ROTATION_DEVIATION
+    return pose_cw if usable else np.asarray(fallback_cw, np.float64)
 
 
 def format_line(name: str, pose_cw: np.ndarray) -> str:
@@ -74,6 +97,9 @@ def format_line(name: str, pose_cw: np.ndarray) -> str:
         raise ValueError(f"query name {name!r}: the poses file needs a non-empty name without spaces")
     if pose_cw.shape != (4, 4) or not np.isfinite(pose_cw[:3]).all():
         raise ValueError(f"pose of {name} must be a finite [4, 4] T_cw, got {pose_cw.tolist()}")
+    if rotation_deviation(pose_cw[:3, :3]) > MAX_ROTATION_DEVIATION:
+        raise ValueError(f"pose of {name}: its rotation is not a rotation (max |R^T R - I| = "
+                         f"{rotation_deviation(pose_cw[:3, :3]):.3g}); see pose_files.reported_pose")
     numbers = np.concatenate([quaternion_wxyz(pose_cw[:3, :3]), pose_cw[:3, 3]])
     return " ".join([name] + [repr(float(v)) for v in numbers])
 

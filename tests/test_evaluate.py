@@ -70,7 +70,7 @@ def test_per_query_csv_plots_and_markdown(evaluated):
 
 def test_poses_txt_has_every_query_in_the_long_term_visual_localization_format(evaluated, tiny_benchmark):
     """eval/poses.txt: `name qw qx qy qz tx ty tz` per query in per_query.csv order, name relative to the
-    area's image folder, the scored pose where finite (read back with scipy), else the top-1 view's."""
+    area's image folder, the scored pose where it is one (read back with scipy), else the top-1 view's."""
     from scipy.spatial.transform import Rotation
 
     workdir, config, _ = evaluated
@@ -85,7 +85,9 @@ def test_poses_txt_has_every_query_in_the_long_term_visual_localization_format(e
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix(), [tx, ty, tz]
         scored = np.array([float(v) for v in row["pose_cw"].split()]).reshape(4, 4)
-        expected = scored if np.isfinite(scored).all() else database_views[int(row["retrieved"].split()[0])].pose_cw
+        # a diverged PnP returns no rotation (the tiny run's 6-step model has such queries)
+        is_pose = np.isfinite(scored).all() and np.abs(scored[:3, :3].T @ scored[:3, :3] - np.eye(3)).max() < 1e-3
+        expected = scored if is_pose else database_views[int(row["retrieved"].split()[0])].pose_cw
         np.testing.assert_allclose(pose, expected, atol=1e-6)
 
 

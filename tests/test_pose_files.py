@@ -63,6 +63,19 @@ def test_reported_pose_falls_back_to_the_top_retrieved_view_only_without_an_esti
     estimate, fallback = np.eye(4), np.diag([1.0, -1.0, -1.0, 1.0])
     np.testing.assert_array_equal(pose_files.reported_pose(estimate, fallback), estimate)
     np.testing.assert_array_equal(pose_files.reported_pose(np.full((4, 4), np.nan), fallback), fallback)
+    diverged = np.eye(4)
+    diverged[:3, :3] *= 1.2  # what a diverged PnP can return: no rotation
+    np.testing.assert_array_equal(pose_files.reported_pose(diverged, fallback), fallback)
+    with pytest.raises(ValueError, match="is not a rotation"):
+        pose_files.format_line("q.png", diverged)
+
+
+def test_a_float32_estimate_is_written_as_its_nearest_rotation():
+    rotation = Rotation.from_rotvec([0.3, -1.0, 2.0])
+    noisy = rotation.as_matrix().astype(np.float32).astype(np.float64) + 1e-7  # |R^T R - I| ~ 4e-7
+    qw, qx, qy, qz = pose_files.quaternion_wxyz(noisy)
+    assert abs(np.linalg.norm([qw, qx, qy, qz]) - 1) < 1e-12
+    assert (Rotation.from_quat([qx, qy, qz, qw]) * rotation.inv()).magnitude() < 1e-6
 
 
 def test_query_names_are_relative_to_the_area_image_folder(tmp_path):
