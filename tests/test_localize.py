@@ -200,8 +200,9 @@ def test_image_list_writes_the_poses_file(reference_run, setup, tmp_path, capsys
     assert list(poses) == names
     assert localize.main(["--workdir", str(workdir), "--image", entries[0].image_path, "--intrinsics", intrinsics]) == 0
     printed = json.loads(capsys.readouterr().out)
-    single = np.array(printed["pose_cw"], dtype=float)  # null (no pose) -> NaN: the top-1 view's pose instead
-    expected = single if np.isfinite(single).all() else db.pose_cw[printed["retrieved"][0]["index"]]
+    single = np.array(printed["pose_cw"], dtype=float)  # null (no pose) -> NaN
+    is_pose = np.isfinite(single).all() and np.abs(single[:3, :3].T @ single[:3, :3] - np.eye(3)).max() < 1e-3
+    expected = single if is_pose else db.pose_cw[printed["retrieved"][0]["index"]]  # else the top-1 view's
     np.testing.assert_allclose(poses[names[0]], expected, atol=1e-6)
     with pytest.raises(SystemExit):  # the model is the checkpoint's
         localize.main(["--workdir", str(workdir), "--image_list", str(listing), "--config.model.descriptor_dim=16"])
