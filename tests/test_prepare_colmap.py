@@ -227,3 +227,11 @@ def test_area_map_sends_images_to_areas_by_prefix(prepared, tmp_path):
     summary = prepare_colmap.main(argv)
     assert list(summary["groups"]) == ["mapping"]
     assert Path(tmp_path / "out" / "files" / "mapping_train.txt").is_file()
+
+
+def test_without_pycolmap_the_error_says_how_to_install_it(prepared, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pycolmap", None)  # `import pycolmap` raises ImportError
+    message = _cli_error(prepared.argv, capsys)
+    assert 'pip install ".[colmap]"' in message
