@@ -92,3 +92,45 @@ def test_view_image_descriptors_see_the_rendered_colours():
     first, second = np.asarray(encode(params, colours)), np.asarray(encode(params, -colours))
     assert np.abs(first - second).max() > 1e-2
     np.testing.assert_allclose(np.linalg.norm(first, axis=-1), 1.0, atol=1e-4)
+
+
+def test_view_prior_adds_a_cosine_kernel_of_the_offset_to_the_similarity():
+    """model.point.view_prior: the last VIEW_PRIOR_DIMS of point . patch equal scale x (cos(wx du) +
+    cos(wy dv)), du, dv = the point's projection in its database view (cv2) minus the patch centre,
+    w = pi / (2 x size); 0 for points behind that camera; the encoders fill the other dimensions."""
+    import cv2
+
+    config = configs.tiny()
+    config.point.view_prior = True
+    model = EP2PLoc(config)
+    params = model.init_params(jax.random.key(0))
+    assert float(params["params"]["view_prior_scale"]) == 1.0
+    h, w = config.image_hw
+    points, _, _ = _cloud(3, config.point_budget)
+    points[:5, 2] = -6.0  # behind the camera (camera z = -2)
+    valid = jnp.ones(config.point_budget, bool)
+    encoding = jax.jit(lambda p: model.apply(p, points, valid, None, POSE, K, method=EP2PLoc.encode_points))(params)
+    image = jax.random.uniform(jax.random.key(1), (h, w, 3), minval=-1.0, maxval=1.0)
+    patch_desc = np.asarray(jax.jit(lambda p: model.apply(p, image, method=EP2PLoc.encode_image).patch_desc)(params))
+    point_desc = np.asarray(encoding.point_desc)
+    assert point_desc.shape[-1] == patch_desc.shape[-1] == config.descriptor_dim
+    d = view.VIEW_PRIOR_DIMS
+    got = point_desc[:, -d:] @ patch_desc[:, -d:].T
+    uv, _ = cv2.projectPoints(points.astype(np.float64), cv2.Rodrigues(POSE[:3, :3].astype(np.float64))[0],
+                              POSE[:3, 3].astype(np.float64), K.astype(np.float64), None)
+    uv = np.clip(uv[:, 0], [-w, -h], [2 * w, 2 * h])
+    g = model.stride
+    grid_h, grid_w = -(-h // g), -(-w // g)
+    centres = np.array([[c * g + (g - 1) / 2, r * g + (g - 1) / 2] for r in range(grid_h) for c in range(grid_w)])
+    delta = uv[:, None] - centres[None]
+    expected = np.cos(np.pi / (2 * w) * delta[..., 0]) + np.cos(np.pi / (2 * h) * delta[..., 1])
+    kept = np.asarray(encoding.point_valid) & (points[:, 2] + POSE[2, 3] > 0.05)
+    assert kept.sum() > 100 and not kept[:5].any()
+    np.testing.assert_allclose(got[kept], expected[kept], atol=1e-4)
+    np.testing.assert_allclose(got[~kept], 0.0, atol=1e-6)
+    # nearest patch centre has the largest prior: the kernel falls with the offset
+    nearest = np.argmin(np.linalg.norm(delta, axis=-1), 1)
+    inside = kept & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    assert inside.sum() > 50
+    np.testing.assert_array_equal(np.argmax(got, 1)[inside], nearest[inside])
+    np.testing.assert_allclose(np.linalg.norm(point_desc[kept, :-d], axis=-1), 1.0, atol=1e-4)

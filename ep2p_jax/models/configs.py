@@ -43,6 +43,10 @@ def full() -> ml_collections.ConfigDict:
     # encoder, and read at each point's projection, added to its descriptor (a siamese cue: the no-learning
     # match of such renderings with the query beats the trained networks, docs/probes.md); needs colours
     c.point.view_image = False
+    # ours: the distance between each point's projection in that view and each query patch as a prior
+    # in the patch logits (models.view.view_prior_features: a cosine kernel through the descriptors'
+    # last VIEW_PRIOR_DIMS dimensions, width learned); needs nothing but the view's camera
+    c.point.view_prior = False
     c.point.colour_features = False  # ours: point RGB as encoder input (needs <area>/pointcloud_rgb/); False = geometry only, the paper's input
     # voxels per level (5, 10, 20, 40, 80 cm): level 0 holds every point; the rest ~1.7-3.3x the
     # counts measured on a 8x6x3 m room scan of 24,576 points (18148, 9760, 3157, 856, 231;

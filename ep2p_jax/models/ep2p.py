@@ -86,10 +86,15 @@ def compact_points(points: jax.Array, keep: jax.Array, budget: int) -> tuple[jax
     return jnp.where(valid[:, None], points[order], 0.0), valid, order.astype(jnp.int32)
 
 
+def content_dim(c: ml_collections.ConfigDict) -> int:
+    """Descriptor dimensions the encoders write: all of descriptor_dim, less the view prior's."""
+    return c.descriptor_dim - (view.VIEW_PRIOR_DIMS if c.point.get("view_prior", False) else 0)
+
+
 def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
     """The Swin image encoder of a model config."""
     return swin.SwinEncoder(embed_dim=c.image.embed_dim, depths=tuple(c.image.depths),
-                            num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=c.descriptor_dim,
+                            num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=content_dim(c),
                             layer_scale=c.image.layer_scale, patch_norm=c.image.patch_norm,
                             absolute_position=c.image.get("absolute_position", False))
 
@@ -100,7 +105,7 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
     return point_transformer.FastPointTransformer(
         voxel_size=p.voxel_size, layers=tuple(p.layers), planes=tuple(p.planes), init_dim=p.init_dim,
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
-        out_dim=c.descriptor_dim, voxel_budgets=tuple(p.voxel_budgets),
+        out_dim=content_dim(c), voxel_budgets=tuple(p.voxel_budgets),
         coordinate_scale=p.get("coordinate_scale", 0.0), colour_features=p.get("colour_features", False),
         view_features=VIEW_FEATURES if p.get("view_features", False) else 0)
 
@@ -138,6 +143,8 @@ class EP2PLoc(nn.Module):
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
         if c.point.get("view_image", False):  # weight of the rendered view's features in the point descriptor
             self.view_image_scale = self.param("view_image_scale", nn.initializers.ones, ())
+        if c.point.get("view_prior", False):  # strength of the view prior (a Gaussian of width ~26 px at 128 px)
+            self.view_prior_scale = self.param("view_prior_scale", nn.initializers.ones, ())
 
     @property
     def stride(self) -> int:
@@ -150,14 +157,19 @@ class EP2PLoc(nn.Module):
 
     def encode_image(self, image: jax.Array) -> ImageEncoding:
         patch_desc = self.image_encoder(image)
-        return ImageEncoding(patch_desc, self.image_vlad(patch_desc, jnp.ones(patch_desc.shape[:1], bool)))
+        global_desc = self.image_vlad(patch_desc, jnp.ones(patch_desc.shape[:1], bool))
+        if self.config.point.get("view_prior", False):  # the patch centres, for the points' view prior
+            image_hw = tuple(image.shape[:2])
+            centres = view.patch_centres(self.patch_grid(image_hw), self.stride)
+            patch_desc = jnp.concatenate([patch_desc, view.view_prior_features(centres, image_hw)], -1)
+        return ImageEncoding(patch_desc, global_desc)
 
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
                       view_pose: jax.Array | None = None, view_K: jax.Array | None = None) -> PointEncoding:
         point_config, image_hw = self.config.point, tuple(self.config.image_hw)
-        wants_view = point_config.get("view_features", False) or point_config.get("view_image", False)
+        wants_view = any(point_config.get(key, False) for key in ("view_features", "view_image", "view_prior"))
         if wants_view and (view_pose is None or view_K is None):
-            raise ValueError("model.point.view_features / view_image need the submap's own camera (view_pose "
+            raise ValueError("model.point.view_features / view_image / view_prior need the submap's own camera (view_pose "
                              "f32[4, 4] T_cw and view_K f32[3, 3], in the frame of the points)")
         features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.get("view_features") else None
         point_desc, aux = self.point_encoder(points, valid, colours if point_config.get("colour_features") else None,
@@ -173,6 +185,13 @@ class EP2PLoc(nn.Module):
             sampled = view.sample_grid(grid, uv, self.stride)
             point_desc = l2_normalize(point_desc + self.view_image_scale * sampled) * aux["point_valid"][:, None]
         global_desc = self.point_vlad(point_desc, aux["point_valid"])
+        if point_config.get("view_prior", False):
+            # each point's place in its database view, against the patch centres' (`encode_image`): the
+            # dot product adds scale x (cos(w du) + cos(w dv)) to the similarity (view.view_prior_features);
+            # 0 behind that camera. After the global descriptor, which stays a descriptor of content.
+            uv, depth = geometry.project(points, view_pose, view_K)
+            prior = view.view_prior_features(uv, image_hw) * (aux["point_valid"] & (depth > 0.05))[:, None]
+            point_desc = jnp.concatenate([point_desc, self.view_prior_scale * prior], -1)
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
                              aux["num_dropped_points"], aux["num_dropped_voxels"])
 

@@ -12,6 +12,7 @@ from ep2p_jax.models import heads
 
 VIEW_FREQS = 3  # sine-cosine frequencies of the database-image position (`view_features`)
 VIEW_FEATURES = 4 * VIEW_FREQS + 3
+VIEW_PRIOR_DIMS = 4  # descriptor dimensions that carry the view prior (`view_prior_features`)
 
 
 def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array,
@@ -30,6 +31,23 @@ def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: ja
     scaled = jnp.clip(jnp.stack([(2.0 * uv[:, 0] + 1.0) / w - 1.0, (2.0 * uv[:, 1] + 1.0) / h - 1.0], -1), -2.0, 2.0)
     d = jnp.clip(depth / 10.0, 0.0, 2.0)[:, None]
     return jnp.concatenate([scaled, d, heads.positional_encoding(scaled, VIEW_FREQS)], -1) * valid[:, None]
+
+
+def view_prior_features(uv: jax.Array, image_hw: tuple[int, int]) -> jax.Array:
+    """[cos wx u, sin wx u, cos wy v, sin wy v] of pixel positions uv f[..., 2], w = pi / (2 x size):
+    f[..., VIEW_PRIOR_DIMS]. The dot product of two rows is cos(wx du) + cos(wy dv), a kernel of the
+    offset that falls monotonically to |du| = 2 W (|dv| = 2 H), near the origin 2 - (w du)^2 / 2 -
+    (w dv)^2 / 2: a Gaussian log-prior. Positions are clipped to [-W, 2 W] x [-H, 2 H] first."""
+    h, w = image_hw
+    u = jnp.clip(uv[..., 0], -w, 2.0 * w) * (jnp.pi / (2.0 * w))
+    v = jnp.clip(uv[..., 1], -h, 2.0 * h) * (jnp.pi / (2.0 * h))
+    return jnp.stack([jnp.cos(u), jnp.sin(u), jnp.cos(v), jnp.sin(v)], -1)
+
+
+def patch_centres(grid_hw: tuple[int, int], stride: int) -> jax.Array:
+    """Pixel centres of a patch grid, row-major: f[Ph * Pw, 2] (u, v) = c * stride + (stride - 1) / 2."""
+    rows, cols = jnp.meshgrid(jnp.arange(grid_hw[0]), jnp.arange(grid_hw[1]), indexing="ij")
+    return jnp.stack([cols.reshape(-1), rows.reshape(-1)], -1).astype(jnp.float32) * stride + (stride - 1) / 2.0
 
 
 def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw: jax.Array, K: jax.Array,
