@@ -3,14 +3,29 @@ what local colour, the database view's pose, and a rendering of the submap in th
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 
-def _baseline_pairs(config, workdir: str, step: int | None = None, with_valid: bool = False):
-    """The held-out pairs of `probe`, for the no-learning baselines: yields per pair (points f[M, 3] in
-    the submap's host-centred frame, in-image bool[M] (valid and label > 0), label i32[M], point
-    colours f[M, 3] in [-1, 1] or None, query pixels f[H, W, 3], the database camera's T_cw in the
-    same frame, its K)."""
+class Pair(NamedTuple):
+    """One held-out pair: a test query and the database submap covering most of its view."""
+
+    points: np.ndarray  # f[M, 3] in the submap's host-centred frame
+    inside: np.ndarray  # bool[M]: valid and label > 0 (in the query image, not occluded)
+    label: np.ndarray  # i32[M] patch class under the query's true pose (0 = not in image)
+    colours: np.ndarray | None  # f[M, 3] in [-1, 1], None without colours
+    pixels: np.ndarray  # f[H, W, 3] the query image
+    view_pose: np.ndarray  # f64[4, 4] T_cw of the submap's own (database) camera, same frame
+    view_K: np.ndarray  # its K
+    valid: np.ndarray  # bool[M] the database's valid points
+    query_pose: np.ndarray  # f64[4, 4] the query's true T_cw, same frame
+    query_K: np.ndarray  # its K at the model's image size
+    point_desc: np.ndarray  # f[M, D] the database's point descriptors
+
+
+def _baseline_pairs(config, workdir: str, step: int | None = None):
+    """The held-out pairs of `probe` (`Pair`s), for the no-learning baselines and benchmarks/patch_pnp.py."""
     import jax
 
     from ep2p_jax import database as database_lib
@@ -51,9 +66,10 @@ def _baseline_pairs(config, workdir: str, step: int | None = None, with_valid: b
         label, _ = jax.device_get(label_fn(db.points[best][None], db.valid[best][None],
                                            evaluate._local_pose(entry.pose_cw, db.centroid[best]).astype(np.float32),
                                            K.astype(np.float32), own, own_valid))
-        pair = (np.asarray(db.points[best]), db.valid[best] & (label[0] > 0), label[0], point_colours, pixels,
-                evaluate._local_pose(db.pose_cw[best], db.centroid[best]), db.K[best])
-        yield pair + (np.asarray(db.valid[best]),) if with_valid else pair
+        yield Pair(np.asarray(db.points[best]), db.valid[best] & (label[0] > 0), label[0], point_colours, pixels,
+                   evaluate._local_pose(db.pose_cw[best], db.centroid[best]), db.K[best], np.asarray(db.valid[best]),
+                   evaluate._local_pose(entry.pose_cw, db.centroid[best]), K,
+                   np.asarray(db.point_desc[best], np.float32))
 
 
 def _score(ranked: np.ndarray, label: np.ndarray) -> tuple[int, int]:
@@ -74,7 +90,7 @@ def colour_baseline(config, workdir: str, step: int | None = None) -> dict:
         return rgb / (rgb.sum(-1, keepdims=True) + 1e-3)
 
     top1 = top5 = counted = 0
-    for _, inside, label, point_colours, pixels, _, _ in _baseline_pairs(config, workdir, step):
+    for _, inside, label, point_colours, pixels, *_ in _baseline_pairs(config, workdir, step):
         if point_colours is None:
             raise ValueError("the colour baseline needs a coloured benchmark (format 2)")
         patch_mean = pixels[: h // g * g, : w // g * g].reshape(h // g, g, w // g, g, 3).mean((1, 3)).reshape(-1, 3)
@@ -98,7 +114,7 @@ def pose_prior_baseline(config, workdir: str, step: int | None = None) -> dict:
     top1 = top5 = counted = 0
     from ep2p_jax import geometry
 
-    for points, inside, label, _, _, pose, K in _baseline_pairs(config, workdir, step):
+    for points, inside, label, _, _, pose, K, *_ in _baseline_pairs(config, workdir, step):
         uv, depth = (np.asarray(a, np.float64) for a in geometry.project(points[inside], pose, K))
         uv = np.where(depth[:, None] > 1e-6, uv, np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
         distance = np.linalg.norm(uv[:, None] - centres[None], axis=-1)
@@ -162,7 +178,7 @@ def registration_baseline(config, workdir: str, step: int | None = None, cell: i
 
     hits = {name: [0, 0] for name in ("content", "both", "shift")}
     counted = 0
-    for points, inside, label, colours, pixels, pose, K, valid in _baseline_pairs(config, workdir, step, with_valid=True):
+    for points, inside, label, colours, pixels, pose, K, valid, *_ in _baseline_pairs(config, workdir, step):
         if colours is None:
             raise ValueError("the registration baseline needs a coloured benchmark (format 2)")
         chosen = np.flatnonzero(inside)

@@ -1,0 +1,173 @@
+"""What patch matching localizes: EPnP + RANSAC on patch centres, on the learning probe's held-out pairs.
+
+Usage:
+    python benchmarks/patch_pnp.py CONFIG --workdir DIR [--step S] [--correct 0.05,0.1,...]
+        [--selected 128,256,512] [--threshold_px 12] [--out JSON]
+
+Each held-out pair of benchmarks/learning.py is one test query against the database submap that
+covers most of its view (registration: retrieval is not part of it). Every correspondence is a
+3D point and the centre of a patch (what the patch classifier alone gives, before the pixel-MLP),
+solved by OpenCV's EPnP + RANSAC (1,000 iterations, inlier threshold --threshold_px); recall is
+the share of pairs within (0.1 m, 1 deg), (0.25 m, 2 deg), (1 m, 5 deg) of the true pose.
+
+  simulated   the in-image points, each at its true patch with probability p (--correct), else at a
+              uniformly random patch: the patch top-1 accuracy at which patch centres localize;
+  model       the checkpoint's classifier: the --selected points most likely in the image, each at
+              its most likely patch ("model"), or the truly in-image points at their most likely
+              patch ("model, true visibility"); with the share of selected points at their true patch.
+
+Prints a table, writes JSON (default benchmarks/results/patch_pnp_<workdir name>.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import cv2
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RANSAC_ITERATIONS = 1000
+MIN_POINTS = 6
+
+
+def pose_error(pose: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(position error m, rotation error deg) of T_cw f[4, 4] against the truth (docs/design.md 2)."""
+    if not np.all(np.isfinite(pose)):
+        return float("inf"), 180.0
+    centre = -pose[:3, :3].T @ pose[:3, 3]
+    true_centre = -truth[:3, :3].T @ truth[:3, 3]
+    cos = (np.trace(pose[:3, :3] @ truth[:3, :3].T) - 1.0) / 2.0
+    return float(np.linalg.norm(centre - true_centre)), float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def ransac_pose(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px: float, seed: int,
+                refine: bool = True) -> np.ndarray:
+    """EPnP + RANSAC (+ LM on the inliers): T_cw f64[4, 4], NaN when it fails or has < MIN_POINTS points."""
+    if len(x3d) < MIN_POINTS:
+        return np.full((4, 4), np.nan)
+    cv2.setRNGSeed(seed)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        np.asarray(x3d, np.float64), np.asarray(x2d, np.float64), np.asarray(K, np.float64), None,
+        iterationsCount=RANSAC_ITERATIONS, reprojectionError=threshold_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inliers is None:
+        return np.full((4, 4), np.nan)
+    if refine and len(inliers) >= MIN_POINTS:  # Levenberg-Marquardt on the inliers (EPnP alone is noisy)
+        index = inliers[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(np.asarray(x3d, np.float64)[index], np.asarray(x2d, np.float64)[index],
+                                          np.asarray(K, np.float64), None, rvec, tvec)
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+    pose[:3, 3] = tvec.reshape(3)
+    return pose
+
+
+def patch_centres(stride: int, grid_hw: tuple[int, int]) -> np.ndarray:
+    """Pixel centres f[1 + P, 2] of the patch classes (row 0, "not in image", unused)."""
+    rows, cols = np.meshgrid(np.arange(grid_hw[0]), np.arange(grid_hw[1]), indexing="ij")
+    centres = np.stack([cols.reshape(-1), rows.reshape(-1)], -1) * stride + (stride - 1) / 2.0
+    return np.concatenate([np.zeros((1, 2)), centres], 0)
+
+
+def recall(errors: list[tuple[float, float]]) -> dict:
+    from ep2p_jax import metrics
+
+    position, rotation = (np.array(e, float) for e in zip(*errors)) if errors else (np.zeros(0), np.zeros(0))
+    return metrics.localization_recall(position, rotation)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("config", help="unused when --workdir has a config.json (kept for symmetry with learning.py)")
+    parser.add_argument("--workdir", required=True)
+    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    parser.add_argument("--correct", default="0.02,0.05,0.1,0.15,0.2,0.3,0.5",
+                        help="simulated shares of in-image points at their true patch")
+    parser.add_argument("--selected", default="128,256,512", help="points the model part keeps, most likely in the image")
+    parser.add_argument("--threshold_px", type=float, default=12.0, help="RANSAC inlier threshold (px)")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    import jax
+
+    from ep2p_jax import compile_cache
+    from ep2p_jax import localize as localize_lib
+    from ep2p_jax.models.ep2p import EP2PLoc
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import learning_baselines as baselines
+    from _results import write_results
+
+    compile_cache.enable_persistent_cache()
+    start = time.perf_counter()
+    config = localize_lib.workdir_config(args.workdir)
+    params, step = localize_lib.restore_params(args.workdir, config, args.step)
+    model = EP2PLoc(config.model)
+    image_hw = tuple(config.model.image_hw)
+    grid_hw = model.patch_grid(image_hw)
+    centres = patch_centres(model.stride, grid_hw)
+    num_patches = int(np.prod(grid_hw))
+    shares = [float(s) for s in args.correct.split(",") if s.strip()]
+    selected = [int(s) for s in args.selected.split(",") if s.strip()]
+
+    @jax.jit
+    def classify(params, pixels, point_desc):
+        image = model.apply(params, pixels, method=EP2PLoc.encode_image)
+        logits = model.apply(params, point_desc, image.patch_desc, image.global_desc, method=EP2PLoc.classify_patches)
+        return 1.0 - jax.nn.softmax(logits, -1)[:, 0], jax.numpy.argmax(logits[:, 1:], -1) + 1
+
+    rng = np.random.default_rng(0)
+    errors: dict[str, list] = {}
+    right: dict[str, list] = {}
+    pairs = 0
+    for pair in baselines._baseline_pairs(config, args.workdir, step):
+        pairs += 1
+        inside = np.flatnonzero(pair.inside)
+        for share in shares:  # simulated: true patch with probability `share`, else a random one
+            guess = np.where(rng.random(len(inside)) < share, pair.label[inside],
+                             rng.integers(1, num_patches + 1, len(inside)))
+            for refine in (False, True):
+                pose = ransac_pose(pair.points[inside], centres[guess], pair.query_K, args.threshold_px, pairs, refine)
+                name = f"simulated {share:g}" + (", LM" if refine else "")
+                errors.setdefault(name, []).append(pose_error(pose, pair.query_pose))
+        p_in, best = jax.device_get(classify(params, pair.pixels.astype(np.float32), pair.point_desc))
+        candidates = np.flatnonzero(pair.valid)
+        order = candidates[np.argsort(-p_in[candidates], kind="stable")]
+        for count in selected:
+            chosen = order[:count]
+            pose = ransac_pose(pair.points[chosen], centres[best[chosen]], pair.query_K, args.threshold_px, pairs)
+            errors.setdefault(f"model, top {count}", []).append(pose_error(pose, pair.query_pose))
+            right.setdefault(f"model, top {count}", []).append(float(np.mean(best[chosen] == pair.label[chosen])))
+        pose = ransac_pose(pair.points[inside], centres[best[inside]], pair.query_K, args.threshold_px, pairs)
+        errors.setdefault("model, true visibility", []).append(pose_error(pose, pair.query_pose))
+        right.setdefault("model, true visibility", []).append(
+            float(np.mean(best[inside] == pair.label[inside])) if len(inside) else 0.0)
+
+    rows = []
+    for name, errs in errors.items():
+        row = {"setting": name, **recall(errs),
+               "median_position_m": float(np.median([e[0] for e in errs])),
+               "median_rotation_deg": float(np.median([e[1] for e in errs]))}
+        if name in right:
+            row["selected_at_true_patch"] = 100.0 * float(np.mean(right[name]))
+        rows.append(row)
+    result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "threshold_px": args.threshold_px,
+              "patches": num_patches, "rows": rows, "seconds": time.perf_counter() - start}
+    print(f"EPnP + RANSAC on patch centres, {pairs} held-out pairs of {args.workdir} (step {step}; "
+          f"{num_patches} patches, threshold {args.threshold_px:g} px)")
+    header = ("setting", "at true patch", "0.1m 1deg", "0.25m 2deg", "1m 5deg", "median m", "median deg")
+    print(" | ".join(f"{h:>24s}" if i == 0 else f"{h:>13s}" for i, h in enumerate(header)))
+    for row in rows:
+        values = (row.get("selected_at_true_patch", float("nan")), row["0.1m_1deg"], row["0.25m_2deg"], row["1m_5deg"],
+                  row["median_position_m"], row["median_rotation_deg"])
+        print(f"{row['setting']:>24s} | " + " | ".join(f"{v:13.2f}" for v in values))
+    name = os.path.basename(os.path.normpath(args.workdir))
+    write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"patch_pnp_{name}.json"), result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
