@@ -22,6 +22,8 @@ class Pair(NamedTuple):
     query_pose: np.ndarray  # f64[4, 4] the query's true T_cw, same frame
     query_K: np.ndarray  # its K at the model's image size
     point_desc: np.ndarray  # f[M, D] the database's point descriptors
+    view_grid: np.ndarray  # the database's rendered-view tokens and projections (model.point.view_cross_layers)
+    view_uv: np.ndarray
 
 
 def _baseline_pairs(config, workdir: str, step: int | None = None):
@@ -69,7 +71,7 @@ def _baseline_pairs(config, workdir: str, step: int | None = None):
         yield Pair(np.asarray(db.points[best]), db.valid[best] & (label[0] > 0), label[0], point_colours, pixels,
                    evaluate._local_pose(db.pose_cw[best], db.centroid[best]), db.K[best], np.asarray(db.valid[best]),
                    evaluate._local_pose(entry.pose_cw, db.centroid[best]), K,
-                   np.asarray(db.point_desc[best], np.float32))
+                   np.asarray(db.point_desc[best], np.float32), db.view_grid[best], db.view_uv[best])
 
 
 def _score(ranked: np.ndarray, label: np.ndarray) -> tuple[int, int]:

@@ -113,10 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     shares = [float(s) for s in args.correct.split(",") if s.strip()]
     selected = [int(s) for s in args.selected.split(",") if s.strip()]
 
+    crossed = config.model.point.get("view_cross_layers", 0) > 0
+
     @jax.jit
-    def classify(params, pixels, point_desc):
+    def classify(params, pixels, point_desc, view_grid, view_uv):
         image = model.apply(params, pixels, method=EP2PLoc.encode_image)
-        logits = model.apply(params, point_desc, image.patch_desc, image.global_desc, method=EP2PLoc.classify_patches)
+        logits = model.apply(params, point_desc, image.patch_desc, image.global_desc, view_grid if crossed else None,
+                             view_uv if crossed else None, method=EP2PLoc.classify_patches)
         return 1.0 - jax.nn.softmax(logits, -1)[:, 0], jax.numpy.argmax(logits[:, 1:], -1) + 1
 
     rng = np.random.default_rng(0)
@@ -133,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
                 pose = ransac_pose(pair.points[inside], centres[guess], pair.query_K, args.threshold_px, pairs, refine)
                 name = f"simulated {share:g}" + (", LM" if refine else "")
                 errors.setdefault(name, []).append(pose_error(pose, pair.query_pose))
-        p_in, best = jax.device_get(classify(params, pair.pixels.astype(np.float32), pair.point_desc))
+        p_in, best = jax.device_get(classify(params, pair.pixels.astype(np.float32), pair.point_desc,
+                                                 pair.view_grid, pair.view_uv))
         candidates = np.flatnonzero(pair.valid)
         order = candidates[np.argsort(-p_in[candidates], kind="stable")]
         for count in selected:

@@ -157,6 +157,13 @@ def validate(config: ml_collections.ConfigDict) -> None:
     heads_count = int(config.model.heads.cross_attention_heads)
     need(heads_count == 0 or config.model.descriptor_dim % heads_count == 0, "model.heads.cross_attention_heads",
          f"a divisor of model.descriptor_dim ({config.model.descriptor_dim})")
+    point = config.model.point
+    need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
+    need(int(point.view_cross_layers) == 0 or point.view_image, "model.point.view_cross_layers",
+         "0 unless model.point.view_image is on (it attends to the rendered view)")
+    content = config.model.descriptor_dim - (4 if point.view_prior else 0)  # models.ep2p.content_dim
+    need(int(point.view_cross_heads) >= 1 and content % int(point.view_cross_heads) == 0, "model.point.view_cross_heads",
+         f"a divisor of the descriptors' content dimensions ({content})")
 
 
 def to_json(config: ml_collections.ConfigDict) -> str:

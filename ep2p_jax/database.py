@@ -53,6 +53,10 @@ class Database:
     K: np.ndarray  # f64[S, 3, 3] of that image, scaled to the model's image size
     num_raw: np.ndarray  # i32[S] points in the submap file
     num_kept: np.ndarray  # i32[S] kept by IPR (before the budget)
+    # model.point.view_cross_layers > 0: each submap's rendered-view tokens and its points' projections
+    # there (ep2p.PointEncoding.view_grid / view_uv); other models store f16[S, 0, 1] / f32[S, 0, 2]
+    view_grid: np.ndarray  # f16[S, P, C]
+    view_uv: np.ndarray  # f32[S, B, 2]
     areas: tuple[str, ...]  # per submap
     image_paths: tuple[str, ...]  # per submap (absolute)
     pointcloud_paths: tuple[str, ...]
@@ -72,13 +76,16 @@ class DatabaseArrays(NamedTuple):
     global_desc: jax.Array  # f32[S, G]
     centroid_hi: jax.Array  # f32[S, 3]
     centroid_lo: jax.Array  # f32[S, 3]  centroid = hi + lo
+    view_grid: jax.Array  # f16[S, P, C] (P = 0 unless model.point.view_cross_layers > 0)
+    view_uv: jax.Array  # f32[S, B, 2] (B = 0 likewise)
 
 
 def device_arrays(db: Database) -> DatabaseArrays:
     """The device pytree of a database (put on the default device)."""
     hi = db.centroid.astype(np.float32)
     lo = (db.centroid - hi.astype(np.float64)).astype(np.float32)
-    return DatabaseArrays(*(jnp.asarray(a) for a in (db.points, db.valid, db.point_desc, db.global_desc, hi, lo)))
+    return DatabaseArrays(*(jnp.asarray(a) for a in (db.points, db.valid, db.point_desc, db.global_desc, hi, lo,
+                                                     db.view_grid, db.view_uv)))
 
 
 # ---------------------------------------------------------------------------- identity
@@ -148,7 +155,8 @@ _ENCODERS: dict = {}
 def encoder(model_config: ml_collections.ConfigDict, budget: int, use_ipr: bool):
     """Jitted encode(params, points f32[M,3], valid bool[M], pose f32[4,4], K f32[3,3]) ->
     (centred f32[B,3], valid bool[B], point_desc f16[B,D], global_desc f32[G], mean f32[3],
-    num_kept i32[]) for one model config and budget B; cached so each process compiles it once
+    num_kept i32[], view_grid f16[P,C], view_uv f32[B,2] (P = B = 0 without model.point.view_cross_layers))
+    for one model config and budget B; cached so each process compiles it once
     per submap size."""
     key = (config_lib.to_json(model_config), int(budget), bool(use_ipr))
     if key not in _ENCODERS:
@@ -170,8 +178,10 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
         colours = jnp.where(kept[:, None], colours[index], 0.0)
         view_pose = geometry.pose_in_frame(pose, mean)  # the submap's own camera, centred frame
         encoding = model.apply(params, centred, kept, colours, view_pose, K, method=EP2PLoc.encode_points)
+        view_grid = jnp.zeros((0, 1)) if encoding.view_grid is None else encoding.view_grid
+        view_uv = jnp.zeros((0, 2)) if encoding.view_uv is None else encoding.view_uv
         return (centred, encoding.point_valid, encoding.point_desc.astype(jnp.float16), encoding.global_desc,
-                mean, num_kept)
+                mean, num_kept, view_grid.astype(jnp.float16), view_uv.astype(jnp.float32))
 
     return jax.jit(encode)
 
@@ -199,7 +209,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
     encode = encoder(config.model, ident["point_budget"], ident["ipr"])
     image_hw = tuple(config.model.image_hw)
     fields = {name: [] for name in ("points", "valid", "point_desc", "global_desc", "centroid", "K", "num_raw",
-                                    "num_kept")}
+                                    "num_kept", "view_grid", "view_uv")}
     for index, entry in enumerate(tqdm(entries, desc=f"database {area}", disable=not progress, leave=False)):
         raw = benchmark.load_submap(entry.pointcloud_path)
         _, K = benchmark.load_image(entry.image_path, image_hw, entry.K)  # K scaled like the network input
@@ -209,7 +219,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         pose = np.array(entry.pose_cw, np.float64)
         pose[:3, 3] += pose[:3, :3] @ centre  # the same camera in the host-centred frame
         out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32), colours))
-        centred, kept, point_desc, global_desc, mean, num_kept = out
+        centred, kept, point_desc, global_desc, mean, num_kept, view_grid, view_uv = out
         fields["points"].append(np.where(kept[:, None], centred, 0.0).astype(np.float32))
         fields["valid"].append(kept)
         fields["point_desc"].append(point_desc)
@@ -218,6 +228,8 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         fields["K"].append(K)
         fields["num_raw"].append(len(raw))
         fields["num_kept"].append(num_kept)
+        fields["view_grid"].append(view_grid)
+        fields["view_uv"].append(view_uv)
     meta = {**ident, "areas": [area], "checkpoint_step": int(checkpoint_step),
             "benchmark_root": os.path.abspath(root)}
     arrays = {name: np.stack(values) for name, values in fields.items()}
@@ -230,7 +242,8 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
 
 # ---------------------------------------------------------------------------- files
 
-_ARRAYS = ("points", "valid", "point_desc", "global_desc", "centroid", "pose_cw", "K", "num_raw", "num_kept")
+_ARRAYS = ("points", "valid", "point_desc", "global_desc", "centroid", "pose_cw", "K", "num_raw", "num_kept",
+           "view_grid", "view_uv")
 _STRINGS = ("areas", "image_paths", "pointcloud_paths")
 
 
@@ -253,6 +266,10 @@ def load_database(path: str, expected: dict | None = None) -> Database:
                                 f"--workdir DIR`)")
     with np.load(path, allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
+        missing = [name for name in _ARRAYS + _STRINGS if name not in data.files]
+        if missing:  # written by an older version: rebuilt by get_database like another model's
+            raise DatabaseMismatchError(f"database {path} lacks {', '.join(missing)} (an older format); rebuild it "
+                                        f"with `python -m ep2p_jax.evaluate CONFIG --workdir DIR`")
         db = Database(meta=meta, **{name: data[name] for name in _ARRAYS},
                       **{name: tuple(str(s) for s in data[name]) for name in _STRINGS})
     if expected is not None:

@@ -133,13 +133,17 @@ TOP_K_PATCHES = 5  # the probe's top-5 patch accuracy (and its chance 5 / P)
 def _pair_functions(config: ml_collections.ConfigDict):
     """Jitted (encode, logits) of a model config, built once per process (the ablations evaluate the
     same model several times): encode(params, pixels) -> ImageEncoding; logits(params, point_desc
-    f32[B, D], ImageEncoding) -> f32[B, P + 1]."""
+    f32[B, D], ImageEncoding, view_grid, view_uv (the database's, used by model.point.view_cross_layers))
+    -> f32[B, P + 1]."""
     key = config_lib.to_json(config.model)
     if key not in _PAIR_FUNCTIONS:
         model = EP2PLoc(config.model)
         stages = localize_lib.make_stages(model, localize_lib.huber_delta_at_test(config))
-        logits = lambda params, points, image: model.apply(params, points, image.patch_desc,  # noqa: E731
-                                                           image.global_desc, method=EP2PLoc.classify_patches)
+        crossed = config.model.point.get("view_cross_layers", 0) > 0
+
+        def logits(params, points, image, view_grid, view_uv):
+            return model.apply(params, points, image.patch_desc, image.global_desc, view_grid if crossed else None,
+                               view_uv if crossed else None, method=EP2PLoc.classify_patches)
         _PAIR_FUNCTIONS[key] = (jax.jit(stages.encode), jax.jit(logits))
     return _PAIR_FUNCTIONS[key]
 
@@ -178,7 +182,8 @@ def pair_accuracies(config: ml_collections.ConfigDict, params, db: database_lib.
         if coverage[index, best] < config.data.positive_min_coverage:
             continue
         pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
-        logits = np.asarray(logits_fn(params, db.point_desc[best].astype(np.float32), encode(params, pixels)))
+        logits = np.asarray(logits_fn(params, db.point_desc[best].astype(np.float32), encode(params, pixels),
+                                      db.view_grid[best], db.view_uv[best]))
         own, own_valid = batching.submap_in_frame(benchmark.load_submap(entry.pointcloud_path), config.model.num_points,
                                                   0, db.centroid[best])
         label, _ = jax.device_get(label_fn(db.points[best][None], db.valid[best][None],

@@ -156,7 +156,8 @@ class Stages(NamedTuple):
     benchmarks/localize.py for the per-stage latency)."""
 
     encode: Callable  # (params, pixels) -> ImageEncoding
-    classify: Callable  # (params, point_desc f32[k, B, D], patch_desc, image global f32[G])
+    classify: Callable  # (params, point_desc f32[k, B, D], patch_desc, image global f32[G], view_grid
+    #                      f[k, P, C], view_uv f[k, B, 2] (P = B = 0 without model.point.view_cross_layers))
     #                      -> (class i32[k*B], p_in_image f32[k*B], best patch i32[k*B])
     match: Callable  # (params, patch_desc, point_desc f32[k*B, D], class, p_in_image, valid)
     #                   -> (match_index i32[C], x2d f32[C, 2], w2d f32[C, 2], match_valid bool[C])
@@ -173,13 +174,20 @@ def make_stages(model: EP2PLoc, huber_delta: float) -> Stages:
     def encode(params, pixels):
         return model.apply(params, pixels, method=EP2PLoc.encode_image)
 
-    def classify(params, point_desc, patch_desc, image_global=None):
+    crossed = model.config.point.get("view_cross_layers", 0) > 0
+
+    def classify(params, point_desc, patch_desc, image_global=None, view_grid=None, view_uv=None):
         # one submap at a time: memory B x (P + 1), not k B x (P + 1)
-        def one(desc):
-            logits = model.apply(params, desc, patch_desc, image_global, method=EP2PLoc.classify_patches)
+        def one(args):
+            desc, grid, uv = args
+            logits = model.apply(params, desc, patch_desc, image_global, grid if crossed else None,
+                                 uv if crossed else None, method=EP2PLoc.classify_patches)
             best = jnp.argmax(logits[:, 1:], -1).astype(jnp.int32) + 1
             return jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - jax.nn.softmax(logits, -1)[:, 0], best
-        patch_class, in_image_prob, best_patch = jax.lax.map(one, point_desc)
+        k = point_desc.shape[0]
+        if view_grid is None:
+            view_grid, view_uv = jnp.zeros((k, 0, 1)), jnp.zeros((k, 0, 2))
+        patch_class, in_image_prob, best_patch = jax.lax.map(one, (point_desc, view_grid, view_uv))
         return patch_class.reshape(-1), in_image_prob.reshape(-1), best_patch.reshape(-1)
 
     def match(params, patch_desc, point_desc, patch_class, in_image_prob, valid):
@@ -220,7 +228,8 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
         points, valid, point_desc = gather_retrieved(db, retrieved)
         k, budget = retrieved.shape[0], db.points.shape[1]
         patch_class, in_image_prob, best_patch = stages.classify(params, point_desc.reshape(k, budget, -1),
-                                                                 image.patch_desc, image.global_desc)
+                                                                 image.patch_desc, image.global_desc,
+                                                                 db.view_grid[retrieved], db.view_uv[retrieved])
         match_index, x2d, w2d, match_valid = stages.match(params, image.patch_desc, point_desc, patch_class,
                                                           in_image_prob, valid)
         x3d = points[match_index]

@@ -251,7 +251,7 @@ def item_losses(rng, params, model, image_enc, point_enc, positive, K, config, s
     loss_cfg = config.loss
     point_valid = point_enc.point_valid
     logits = model.apply(params, point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc,
-                         method=EP2PLoc.classify_patches)
+                         point_enc.view_grid, point_enc.view_uv, method=EP2PLoc.classify_patches)
     ce, accuracy = patch_loss(logits, positive.patch_label, point_valid, loss_cfg.patch_loss,
                               loss_cfg.visibility_weight)
     in_image = point_valid & (positive.patch_label > 0)

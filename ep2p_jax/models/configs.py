@@ -47,6 +47,12 @@ def full() -> ml_collections.ConfigDict:
     # in the patch logits (models.view.view_prior_features: a cosine kernel through the descriptors'
     # last VIEW_PRIOR_DIMS dimensions, width learned); needs nothing but the view's camera
     c.point.view_prior = False
+    # ours, 0 = off (needs view_image): rounds of self / cross attention between the query's patches and
+    # the rendered view's (heads.ViewCrossAttention, after LoFTR) before matching; the view's update is
+    # read at each point's projection there and added to its descriptor (query-dependent, so the
+    # database keeps each submap's rendered-view tokens and the points' projections)
+    c.point.view_cross_layers = 0
+    c.point.view_cross_heads = 4
     c.point.colour_features = False  # ours: point RGB as encoder input (needs <area>/pointcloud_rgb/); False = geometry only, the paper's input
     # voxels per level (5, 10, 20, 40, 80 cm): level 0 holds every point; the rest ~1.7-3.3x the
     # counts measured on a 8x6x3 m room scan of 24,576 points (18148, 9760, 3157, 856, 231;

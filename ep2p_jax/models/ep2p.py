@@ -66,6 +66,10 @@ class PointEncoding(NamedTuple):
     num_voxels: jax.Array  # i32[5]
     num_dropped_points: jax.Array  # i32[]
     num_dropped_voxels: jax.Array  # i32[4]
+    # with model.point.view_cross_layers > 0 (else None): the rendered view's patch tokens f32[P, C]
+    # (C = content_dim) and each point's projection in that view f32[M, 2], for `classify_patches`
+    view_grid: jax.Array | None = None
+    view_uv: jax.Array | None = None
 
 
 def centre_points(points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -145,6 +149,8 @@ class EP2PLoc(nn.Module):
             self.view_image_scale = self.param("view_image_scale", nn.initializers.ones, ())
         if c.point.get("view_prior", False):  # strength of the view prior (a Gaussian of width ~26 px at 128 px)
             self.view_prior_scale = self.param("view_prior_scale", nn.initializers.ones, ())
+        if c.point.get("view_cross_layers", 0) > 0:
+            self.view_cross = heads.ViewCrossAttention(c.point.view_cross_layers, c.point.view_cross_heads)
 
     @property
     def stride(self) -> int:
@@ -167,6 +173,7 @@ class EP2PLoc(nn.Module):
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
                       view_pose: jax.Array | None = None, view_K: jax.Array | None = None) -> PointEncoding:
         point_config, image_hw = self.config.point, tuple(self.config.image_hw)
+        view_grid = view_uv = None
         wants_view = any(point_config.get(key, False) for key in ("view_features", "view_image", "view_prior"))
         if wants_view and (view_pose is None or view_K is None):
             raise ValueError("model.point.view_features / view_image / view_prior need the submap's own camera (view_pose "
@@ -184,6 +191,8 @@ class EP2PLoc(nn.Module):
             uv, _ = geometry.project(points, view_pose, view_K)
             sampled = view.sample_grid(grid, uv, self.stride)
             point_desc = l2_normalize(point_desc + self.view_image_scale * sampled) * aux["point_valid"][:, None]
+            if point_config.get("view_cross_layers", 0) > 0:
+                view_grid, view_uv = grid.reshape(-1, grid.shape[-1]), uv * aux["point_valid"][:, None]
         global_desc = self.point_vlad(point_desc, aux["point_valid"])
         if point_config.get("view_prior", False):
             # each point's place in its database view, against the patch centres' (`encode_image`): the
@@ -193,11 +202,34 @@ class EP2PLoc(nn.Module):
             prior = view.view_prior_features(uv, image_hw) * (aux["point_valid"] & (depth > 0.05))[:, None]
             point_desc = jnp.concatenate([point_desc, self.view_prior_scale * prior], -1)
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
-                             aux["num_dropped_points"], aux["num_dropped_voxels"])
+                             aux["num_dropped_points"], aux["num_dropped_voxels"], view_grid, view_uv)
 
-    def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array,
-                         image_global: jax.Array | None = None) -> jax.Array:
+    def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array, image_global: jax.Array | None = None,
+                         view_grid: jax.Array | None = None, view_uv: jax.Array | None = None) -> jax.Array:
+        if self.config.point.get("view_cross_layers", 0) > 0:
+            point_desc, patch_desc = self.cross_descriptors(point_desc, patch_desc, view_grid, view_uv)
         return self.classifier(point_desc, patch_desc, context=image_global)
+
+    def cross_descriptors(self, point_desc: jax.Array, patch_desc: jax.Array, view_grid: jax.Array | None,
+                          view_uv: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+        """model.point.view_cross_layers: the query's patches and the submap's rendered view attend to each
+        other (heads.ViewCrossAttention); the view's update, read at each point's projection there, is
+        added to the point's descriptor, the query's to its patches' (content dimensions, re-normalised;
+        the view prior's dimensions stay). Both updates are 0 at initialisation."""
+        if view_grid is None or view_uv is None:
+            raise ValueError("model.point.view_cross_layers > 0: classify_patches needs the submap's view_grid and "
+                             "view_uv (PointEncoding.view_grid / view_uv, stored in the database)")
+        dim = view_grid.shape[-1]
+        image_hw = tuple(self.config.image_hw)
+        grid_hw = self.patch_grid(image_hw)
+        delta_view, delta_query = self.view_cross(view_grid.astype(jnp.float32), patch_desc[:, :dim], grid_hw,
+                                                  grid_hw)  # queries are resized to the model's image size
+        sampled = view.sample_grid(delta_view.reshape(*grid_hw, dim), view_uv.astype(jnp.float32), self.stride)
+        present = jnp.any(point_desc != 0, axis=-1, keepdims=True)  # invalid points stay 0
+        content = l2_normalize(point_desc[:, :dim] + sampled) * present
+        point_desc = jnp.concatenate([content, point_desc[:, dim:]], -1)
+        patch_desc = jnp.concatenate([l2_normalize(patch_desc[:, :dim] + delta_query), patch_desc[:, dim:]], -1)
+        return point_desc, patch_desc
 
     def pixel_features(self, patch_desc: jax.Array, r: jax.Array) -> jax.Array:
         return self.pixel_mlp(patch_desc, r)
@@ -210,7 +242,8 @@ class EP2PLoc(nn.Module):
         pixel features at the patch centres f[P, D], weights f[M, 2] for the first patch)."""
         image_enc = self.encode_image(image)
         point_enc = self.encode_points(points, valid, jnp.zeros_like(points), jnp.eye(4), jnp.eye(3))
-        logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc)
+        logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc,
+                                       point_enc.view_grid, point_enc.view_uv)
         pixel_desc = self.pixel_features(image_enc.patch_desc, jnp.zeros(image_enc.patch_desc.shape[:1] + (2,)))
         weights = self.pnp_weights(point_enc.point_desc, jnp.broadcast_to(pixel_desc[0], point_enc.point_desc.shape))
         return image_enc, point_enc, logits, pixel_desc, weights

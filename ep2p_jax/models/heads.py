@@ -182,3 +182,49 @@ class WeightHead(nn.Module):
         x = nn.Dense(2, name="out")(nn.relu(nn.Dense(self.hidden, name="hidden")(x)))
         log_scale = self.param("log_scale", nn.initializers.constant(self.init_log_scale), ())
         return jnp.exp(log_scale) * jax.nn.softplus(x) + 1e-6
+
+
+class ViewCrossAttention(nn.Module):
+    """Query patches and the rendered database view exchange information before matching (ours, after
+    LoFTR's interleaved self / cross attention): view f[P, C] and query f[P', C] patch tokens (row-major
+    grids of grid_hw / query_hw) -> their updates (delta_view f[P, C], delta_query f[P', C]).
+
+    Each of `layers` rounds: self-attention in each image, cross-attention from each image to the
+    other, an MLP; pre-norm, residual, the same weights for both images (siamese), sine-cosine
+    positions of the patch centres (projected) added once. Every residual branch ends in a
+    zero-initialised projection, so both updates are exactly 0 at initialisation (the model starts as
+    the one without this module) and the gradient reaches every weight from the first step.
+    """
+
+    layers: int = 2
+    num_heads: int = 4
+    num_freqs: int = 4
+
+    @nn.compact
+    def __call__(self, view_tokens: jax.Array, query_tokens: jax.Array, grid_hw: tuple[int, int],
+                 query_hw: tuple[int, int]) -> tuple[jax.Array, jax.Array]:
+        dim = view_tokens.shape[-1]
+        position = nn.Dense(dim, name="position")
+        zeros = nn.initializers.zeros
+
+        def place(hw):  # patch centres scaled to [-1, 1]
+            rows, cols = jnp.meshgrid((jnp.arange(hw[0]) + 0.5) / hw[0], (jnp.arange(hw[1]) + 0.5) / hw[1],
+                                      indexing="ij")
+            return positional_encoding(2.0 * jnp.stack([cols.reshape(-1), rows.reshape(-1)], -1) - 1.0, self.num_freqs)
+
+        start_v, start_q = view_tokens + position(place(grid_hw)), query_tokens + position(place(query_hw))
+        v, q = start_v, start_q
+        for i in range(self.layers):
+            attend = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, out_kernel_init=zeros,
+                                                     name=f"self_{i}")
+            norm = nn.LayerNorm(name=f"self_norm_{i}")
+            v, q = v + attend(norm(v)), q + attend(norm(q))
+            attend = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, out_kernel_init=zeros,
+                                                     name=f"cross_{i}")
+            norm = nn.LayerNorm(name=f"cross_norm_{i}")
+            v, q = v + attend(norm(v), norm(q)), q + attend(norm(q), norm(v))
+            hidden = nn.Dense(2 * dim, name=f"mlp_in_{i}")
+            out = nn.Dense(dim, kernel_init=zeros, name=f"mlp_out_{i}")
+            norm = nn.LayerNorm(name=f"mlp_norm_{i}")
+            v, q = v + out(nn.gelu(hidden(norm(v)))), q + out(nn.gelu(hidden(norm(q))))
+        return v - start_v, q - start_q
