@@ -154,6 +154,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(data.own_positive_steps) >= 0, "data.own_positive_steps", "a step >= 0 (0 = off)")
     for key in ("visibility_hidden", "cross_attention_heads"):
         need(int(config.model.heads[key]) >= 0, f"model.heads.{key}", "an integer >= 0 (0 = off)")
+    pretrained = config.model.image.get("pretrained", "")
+    need(isinstance(pretrained, str) and (not pretrained or pretrained.endswith(".npz")), "model.image.pretrained",
+         "'' or a .npz written by python -m ep2p_jax.models.pretrained convert (a .pth is converted first)")
     heads_count = int(config.model.heads.cross_attention_heads)
     need(heads_count == 0 or config.model.descriptor_dim % heads_count == 0, "model.heads.cross_attention_heads",
          f"a divisor of model.descriptor_dim ({config.model.descriptor_dim})")

@@ -322,7 +322,8 @@ def restore_params(workdir: str, config: ml_collections.ConfigDict, step: int | 
     if manager.latest_step() is None:
         raise FileNotFoundError(f"no checkpoint in {os.path.join(workdir, 'checkpoints')}: train first with "
                                 f"`python -m ep2p_jax.train CONFIG --workdir {workdir}`")
-    abstract = jax.eval_shape(lambda rng: train_state.create_state(config, rng)[2], jax.random.PRNGKey(0))
+    abstract = jax.eval_shape(lambda rng: train_state.create_state(config, rng, pretrained=False)[2],
+                              jax.random.PRNGKey(0))  # shapes only: no pretrained file is read
     state, step = checkpoints.restore_latest(manager, abstract, step)
     return state["params"], step
 

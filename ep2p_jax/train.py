@@ -277,6 +277,19 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         return _train_locked(config, workdir, progress)
 
 
+def initial_state(config: ml_collections.ConfigDict, workdir: str, rng: jax.Array) -> tuple:
+    """(model, optimizer, state, start_step, manager): the latest checkpoint of workdir, or a new
+    state; model.image.pretrained is read only for a new one (a resumed run keeps its weights)."""
+    manager = checkpoint_manager(workdir, config)
+    model, optimizer, state = create_state(config, rng, pretrained=not manager.all_steps())
+    try:
+        state, start_step = restore_latest(manager, state, set_aside=True)
+    except CheckpointMismatchError as error:
+        raise CheckpointMismatchError(
+            f"{error}{config_difference(os.path.join(workdir, 'config.json'), config)}") from None
+    return model, optimizer, state, start_step, manager
+
+
 def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: bool) -> dict:
     ensure_benchmark(config)
     train_areas, test_areas = resolve_areas(config)
@@ -302,13 +315,8 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
 
     # -- model, optimizer, state (restored when the workdir has a checkpoint)
     root_rng = jax.random.PRNGKey(config.seed)
-    model, optimizer, state = create_state(config, jax.random.fold_in(root_rng, 0))
-    manager = checkpoint_manager(workdir, config)
+    model, optimizer, state, start_step, manager = initial_state(config, workdir, jax.random.fold_in(root_rng, 0))
     config_path = os.path.join(workdir, "config.json")
-    try:
-        state, start_step = restore_latest(manager, state, set_aside=True)
-    except CheckpointMismatchError as error:
-        raise CheckpointMismatchError(f"{error}{config_difference(config_path, config)}") from None
     if start_step > config.train.num_steps:
         raise ValueError(f"{workdir} holds a checkpoint at step {start_step}, beyond train.num_steps = "
                          f"{config.train.num_steps}: pass --config.train.num_steps={start_step} or more to continue "

@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import json
+import sys
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -10,6 +13,7 @@ import optax
 from jax.flatten_util import ravel_pytree
 
 from ep2p_jax import config as config_lib
+from ep2p_jax.models import pretrained as pretrained_lib
 from ep2p_jax.models.ep2p import EP2PLoc
 
 # jitted initialisers by (model, optimizer) settings: tests and sweeps create states many times
@@ -32,16 +36,20 @@ def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransform
     return optax.adam(learning_rate_schedule(config))
 
 
-def create_state(config: ml_collections.ConfigDict, rng: jax.Array) -> tuple[EP2PLoc, optax.GradientTransformation, dict]:
+def create_state(config: ml_collections.ConfigDict, rng: jax.Array, pretrained: bool = True,
+                 ) -> tuple[EP2PLoc, optax.GradientTransformation, dict]:
     """Model, optimizer and the initial state {step, params, opt_state} (jitted init, cached).
 
-    The optimizer state is over the flat parameter vector (see `make_train_step`).
+    The optimizer state is over the flat parameter vector (see `make_train_step`). With
+    `pretrained` (a fresh run; a resumed one passes False) the image encoder starts from
+    model.image.pretrained when set (`load_pretrained`).
     """
     model = EP2PLoc(config.model)
     optimizer = make_optimizer(config)
-    key = ("init", config_lib.to_json(config.model), config.train.learning_rate, tuple(config.train.lr_decay_steps),
-           config.train.warmup_steps,
-           config.train.grad_clip_norm)
+    model_json = json.loads(config_lib.to_json(config.model))
+    model_json["image"].pop("pretrained", None)  # where the weights come from does not change the init program
+    key = ("init", json.dumps(model_json, sort_keys=True), config.train.learning_rate,
+           tuple(config.train.lr_decay_steps), config.train.warmup_steps, config.train.grad_clip_norm)
     if key not in _COMPILED:
         def init(rng):
             params = model.init_params(rng)
@@ -49,4 +57,24 @@ def create_state(config: ml_collections.ConfigDict, rng: jax.Array) -> tuple[EP2
                     "opt_state": optimizer.init(ravel_pytree(params)[0]),
                     "kl_norm_ema": jnp.zeros((), jnp.float32)}  # losses.kl_normaliser
         _COMPILED[key] = jax.jit(init)
-    return model, optimizer, _COMPILED[key](rng)
+    state = _COMPILED[key](rng)
+    if pretrained:
+        state = {**state, "params": load_pretrained(config, state["params"])}
+    return model, optimizer, state
+
+
+def load_pretrained(config: ml_collections.ConfigDict, params: dict) -> dict:
+    """params of EP2PLoc with the image encoder from model.image.pretrained (a .npz of
+    `python -m ep2p_jax.models.pretrained convert`); unchanged when the key is empty. Our additions
+    that Swin has not keep their initial values and are listed on stderr."""
+    path = config.model.image.get("pretrained", "")
+    if not path:
+        return params
+    image = config.model.image
+    desc = (f"model.image: embed_dim {image.embed_dim}, depths {tuple(image.depths)}, num_heads "
+            f"{tuple(image.num_heads)}, window {image.window}")
+    encoder, report = pretrained_lib.load_image_encoder(params["params"]["image_encoder"], path, desc)
+    for line in report.lines():
+        print(line, file=sys.stderr)
+    encoder = jax.tree_util.tree_map(jnp.asarray, encoder)
+    return {**params, "params": {**params["params"], "image_encoder": encoder}}

@@ -26,6 +26,9 @@ def full() -> ml_collections.ConfigDict:
     c.image.patch_norm = True  # ours: per-image normalisation over patches before the head (swin.SwinEncoder); False = plain
     c.image.layer_scale = 0.1  # ours: LayerScale init of every block (swin.SwinBlock); 0 = plain Swin blocks
     c.image.absolute_position = False  # Swin's `ape` option (off in Swin-S)
+    # a .npz of published Swin weights (python -m ep2p_jax.models.pretrained convert; README "Start from
+    # published Swin weights"): the image encoder starts from it in a new run; "" = from scratch
+    c.image.pretrained = ""
 
     c.point = ml_collections.ConfigDict()
     c.point.voxel_size = 0.05  # metres; our choice: ~1.5x the ~3 cm spacing of 65,536 pts on a room view
