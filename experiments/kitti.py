@@ -4,7 +4,9 @@
     python -m ep2p_jax.train experiments/kitti.py --workdir runs/kitti
 
 Needs the prepared KITTI benchmark (README, "Real datasets"); fails with that command when it is
-missing. Full model at 376x1241 with 65,536-point submaps: a GPU run.
+missing. Full model at 376x1241 with 65,536-point submaps: a GPU run. From published Swin
+weights (the paper's start): convert as in experiments/fold1.py (--window 32; no --image_hw, Swin-S
+has no absolute position embedding), then add `--config.model.image.pretrained=pretrained/swin_s_w32.npz`.
 """
 
 from ep2p_jax import config as config_lib

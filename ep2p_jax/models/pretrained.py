@@ -269,7 +269,15 @@ def convert_state(state: Mapping[str, np.ndarray], window: int | None = None,
     """Official or MoBY tensors -> ({our name: array}, metadata); every tensor used or listed as ignored."""
     encoder, layout, ignored = select_encoder(state)
     shape = infer_shape(encoder)
-    window = int(window or shape.windows[0])
+    wanted = [key for key in _TOP if key != "absolute_pos_embed"]  # each stage complete, merging between stages
+    for i, depth in enumerate(shape.depths):
+        wanted += [f"layers.{i}.blocks.{j}.{name}" for j in range(depth) for name in _BLOCK]
+        wanted += [f"layers.{i}.downsample.{name}" for name in _MERGE] if i < len(shape.depths) - 1 else []
+    missing = [key for key in wanted if key not in encoder]
+    if missing:
+        raise PretrainedError(f"{missing[0]} is missing: not a complete Swin of {shape.describe()} (a MoBY encoder "
+                              f"with norm_before_mlp='bn' is not supported)")
+    window = shape.windows[0] if window is None else int(window)
     if window < 1:
         raise PretrainedError(f"--window {window}: expected an integer >= 1")
     grid_hw = None if image_hw is None else (-(-int(image_hw[0]) // 4), -(-int(image_hw[1]) // 4))
@@ -303,14 +311,6 @@ def convert_state(state: Mapping[str, np.ndarray], window: int | None = None,
             value = kernel if name.endswith("kernel") else bias
         params[name] = np.ascontiguousarray(value, dtype=np.float32)
         sources.append([name, key])
-    wanted = [key for key in _TOP if key != "absolute_pos_embed"]  # each stage complete, merging between stages
-    for i, depth in enumerate(shape.depths):
-        wanted += [f"layers.{i}.blocks.{j}.{name}" for j in range(depth) for name in _BLOCK]
-        wanted += [f"layers.{i}.downsample.{name}" for name in _MERGE] if i < len(shape.depths) - 1 else []
-    missing = [key for key in wanted if key not in encoder]
-    if missing:
-        raise PretrainedError(f"{missing[0]} is missing: not a complete Swin of {shape.describe()} (a MoBY encoder "
-                              f"with norm_before_mlp='bn' is not supported)")
     meta = {"format": FORMAT_VERSION, "layout": layout, "embed_dim": shape.embed_dim, "depths": list(shape.depths),
             "num_heads": list(shape.num_heads), "window": window, "source_windows": list(shape.windows),
             "position_grid": list(params["absolute_pos_embed"].shape[:2]) if "absolute_pos_embed" in params else None,
