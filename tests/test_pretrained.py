@@ -188,11 +188,11 @@ def test_converted_encoder_matches_the_official_swin_forward(small):
     ours = np.asarray(captured["intermediates"]["LayerNorm_1"]["__call__"][0])  # the final norm, before our head
     expected = official_forward((image.astype(np.float64) + 1) / 2, state, (2, 2), (1, 2), 4)
     assert ours.shape == expected.shape == (4, 4, 32)
-    np.testing.assert_allclose(ours, expected, atol=2e-4, rtol=0)
+    np.testing.assert_allclose(ours, expected, atol=2e-5, rtol=0)  # float32 rounding: measured 1.0e-6 (unit scale)
     # the comparison sees the merge order and the shift mask: either changed is far off
     for changed in (official_forward((image + 1.0) / 2, state, (2, 2), (1, 2), 4, ((0, 0), (0, 1), (1, 0), (1, 1))),
                     official_forward((image + 1.0) / 2, state, (2, 2), (1, 2), 4, use_mask=False)):
-        assert np.abs(changed - expected).max() > 100 * 2e-4
+        assert np.abs(changed - expected).max() > 100 * 2e-5
 
 
 def test_every_source_tensor_is_used_or_reported(small):
@@ -214,10 +214,9 @@ def test_bicubic_resize_matches_torch(size_in, size_out):
     expected = torch.nn.functional.interpolate(torch.from_numpy(grid)[None], size=(size_out, size_out),
                                                mode="bicubic", align_corners=False)[0].numpy()
     np.testing.assert_allclose(pretrained.bicubic_resize(grid, (size_out, size_out)), expected, atol=1e-5)
-    window_in, window_out = (size_in + 1) // 2, (size_out + 1) // 2
     table = grid.reshape(3, -1).T  # rows dy * (2w - 1) + dx, one column per head (Swin's layout)
-    np.testing.assert_allclose(pretrained.resize_bias_table(table, window_out), expected.reshape(3, -1).T, atol=1e-5)
-    assert window_in >= 1
+    np.testing.assert_allclose(pretrained.resize_bias_table(table, (size_out + 1) // 2), expected.reshape(3, -1).T,
+                               atol=1e-5)
 
 
 def test_position_embedding_resize_matches_torch():
@@ -295,15 +294,19 @@ def test_converter_errors_are_one_line_and_name_the_key(tmp_path, small, capsys,
         "layers.1.blocks.1.mlp.fc2.bias is missing": {k: v for k, v in state.items()
                                                       if k != "layers.1.blocks.1.mlp.fc2.bias"},
     }
+    index = "layers.0.blocks.0.attn.relative_position_index"
+    cases["not Swin's relative position index"] = {**state, index: state[index].T.copy()}  # offsets reversed
     for expected, broken in cases.items():
         save_torch(tmp_path / "broken.pth", broken)
         assert pretrained.main(["convert", "--src", str(tmp_path / "broken.pth"), "--out", str(tmp_path / "b.npz")]) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and expected in err[0], err
     assert not (tmp_path / "b.npz").exists()
+    save_torch(tmp_path / "good.pth", state)
     for args, expected in ((["--src", str(tmp_path / "missing.pth")], "no such file"),
                            (["--src", str(tmp_path / "broken.pth"), "--image_hw", "big"], "--image_hw"),
-                           (["--src", str(tmp_path / "broken.pth"), "--out", "x.pth"], ".npz")):
+                           (["--src", str(tmp_path / "good.pth"), "--window", "0"], "--window 0"),
+                           (["--src", str(tmp_path / "good.pth"), "--out", "x.pth"], ".npz")):
         out = [] if "--out" in args else ["--out", str(tmp_path / "b.npz")]
         assert pretrained.main(["convert", *args, *out]) == 1
         err = capsys.readouterr().err.strip().splitlines()
