@@ -26,6 +26,9 @@ def full() -> ml_collections.ConfigDict:
     c.image.patch_norm = True  # ours: per-image normalisation over patches before the head (swin.SwinEncoder); False = plain
     c.image.layer_scale = 0.1  # ours: LayerScale init of every block (swin.SwinBlock); 0 = plain Swin blocks
     c.image.absolute_position = False  # Swin's `ape` option (off in Swin-S)
+    # a .npz of published Swin weights (python -m ep2p_jax.models.pretrained convert; README "Start from
+    # published Swin weights"): the image encoder starts from it in a new run; "" = from scratch
+    c.image.pretrained = ""
 
     c.point = ml_collections.ConfigDict()
     c.point.voxel_size = 0.05  # metres; our choice: ~1.5x the ~3 cm spacing of 65,536 pts on a room view
@@ -43,6 +46,16 @@ def full() -> ml_collections.ConfigDict:
     # encoder, and read at each point's projection, added to its descriptor (a siamese cue: the no-learning
     # match of such renderings with the query beats the trained networks, docs/probes.md); needs colours
     c.point.view_image = False
+    # ours: the distance between each point's projection in that view and each query patch as a prior
+    # in the patch logits (models.view.view_prior_features: a cosine kernel through the descriptors'
+    # last VIEW_PRIOR_DIMS dimensions, width learned); needs nothing but the view's camera
+    c.point.view_prior = False
+    # ours, 0 = off (needs view_image): rounds of self / cross attention between the query's patches and
+    # the rendered view's (heads.ViewCrossAttention, after LoFTR) before matching; the view's update is
+    # read at each point's projection there and added to its descriptor (query-dependent, so the
+    # database keeps each submap's rendered-view tokens and the points' projections)
+    c.point.view_cross_layers = 0
+    c.point.view_cross_heads = 4
     c.point.colour_features = False  # ours: point RGB as encoder input (needs <area>/pointcloud_rgb/); False = geometry only, the paper's input
     # voxels per level (5, 10, 20, 40, 80 cm): level 0 holds every point; the rest ~1.7-3.3x the
     # counts measured on a 8x6x3 m room scan of 24,576 points (18148, 9760, 3157, 856, 231;

@@ -66,6 +66,10 @@ class PointEncoding(NamedTuple):
     num_voxels: jax.Array  # i32[5]
     num_dropped_points: jax.Array  # i32[]
     num_dropped_voxels: jax.Array  # i32[4]
+    # with model.point.view_cross_layers > 0 (else None): the rendered view's patch tokens f32[P, C]
+    # (C = content_dim) and each point's projection in that view f32[M, 2], for `classify_patches`
+    view_grid: jax.Array | None = None
+    view_uv: jax.Array | None = None
 
 
 def centre_points(points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -86,10 +90,15 @@ def compact_points(points: jax.Array, keep: jax.Array, budget: int) -> tuple[jax
     return jnp.where(valid[:, None], points[order], 0.0), valid, order.astype(jnp.int32)
 
 
+def content_dim(c: ml_collections.ConfigDict) -> int:
+    """Descriptor dimensions the encoders write: all of descriptor_dim, less the view prior's."""
+    return c.descriptor_dim - (view.VIEW_PRIOR_DIMS if c.point.get("view_prior", False) else 0)
+
+
 def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
     """The Swin image encoder of a model config."""
     return swin.SwinEncoder(embed_dim=c.image.embed_dim, depths=tuple(c.image.depths),
-                            num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=c.descriptor_dim,
+                            num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=content_dim(c),
                             layer_scale=c.image.layer_scale, patch_norm=c.image.patch_norm,
                             absolute_position=c.image.get("absolute_position", False))
 
@@ -100,7 +109,7 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
     return point_transformer.FastPointTransformer(
         voxel_size=p.voxel_size, layers=tuple(p.layers), planes=tuple(p.planes), init_dim=p.init_dim,
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
-        out_dim=c.descriptor_dim, voxel_budgets=tuple(p.voxel_budgets),
+        out_dim=content_dim(c), voxel_budgets=tuple(p.voxel_budgets),
         coordinate_scale=p.get("coordinate_scale", 0.0), colour_features=p.get("colour_features", False),
         view_features=VIEW_FEATURES if p.get("view_features", False) else 0)
 
@@ -138,6 +147,10 @@ class EP2PLoc(nn.Module):
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
         if c.point.get("view_image", False):  # weight of the rendered view's features in the point descriptor
             self.view_image_scale = self.param("view_image_scale", nn.initializers.ones, ())
+        if c.point.get("view_prior", False):  # strength of the view prior (a Gaussian of width ~26 px at 128 px)
+            self.view_prior_scale = self.param("view_prior_scale", nn.initializers.ones, ())
+        if c.point.get("view_cross_layers", 0) > 0:
+            self.view_cross = heads.ViewCrossAttention(c.point.view_cross_layers, c.point.view_cross_heads)
 
     @property
     def stride(self) -> int:
@@ -150,14 +163,20 @@ class EP2PLoc(nn.Module):
 
     def encode_image(self, image: jax.Array) -> ImageEncoding:
         patch_desc = self.image_encoder(image)
-        return ImageEncoding(patch_desc, self.image_vlad(patch_desc, jnp.ones(patch_desc.shape[:1], bool)))
+        global_desc = self.image_vlad(patch_desc, jnp.ones(patch_desc.shape[:1], bool))
+        if self.config.point.get("view_prior", False):  # the patch centres, for the points' view prior
+            image_hw = tuple(image.shape[:2])
+            centres = view.patch_centres(self.patch_grid(image_hw), self.stride)
+            patch_desc = jnp.concatenate([patch_desc, view.view_prior_features(centres, image_hw)], -1)
+        return ImageEncoding(patch_desc, global_desc)
 
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
                       view_pose: jax.Array | None = None, view_K: jax.Array | None = None) -> PointEncoding:
         point_config, image_hw = self.config.point, tuple(self.config.image_hw)
-        wants_view = point_config.get("view_features", False) or point_config.get("view_image", False)
+        view_grid = view_uv = None
+        wants_view = any(point_config.get(key, False) for key in ("view_features", "view_image", "view_prior"))
         if wants_view and (view_pose is None or view_K is None):
-            raise ValueError("model.point.view_features / view_image need the submap's own camera (view_pose "
+            raise ValueError("model.point.view_features / view_image / view_prior need the submap's own camera (view_pose "
                              "f32[4, 4] T_cw and view_K f32[3, 3], in the frame of the points)")
         features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.get("view_features") else None
         point_desc, aux = self.point_encoder(points, valid, colours if point_config.get("colour_features") else None,
@@ -172,13 +191,45 @@ class EP2PLoc(nn.Module):
             uv, _ = geometry.project(points, view_pose, view_K)
             sampled = view.sample_grid(grid, uv, self.stride)
             point_desc = l2_normalize(point_desc + self.view_image_scale * sampled) * aux["point_valid"][:, None]
+            if point_config.get("view_cross_layers", 0) > 0:
+                view_grid, view_uv = grid.reshape(-1, grid.shape[-1]), uv * aux["point_valid"][:, None]
         global_desc = self.point_vlad(point_desc, aux["point_valid"])
+        if point_config.get("view_prior", False):
+            # each point's place in its database view, against the patch centres' (`encode_image`): the
+            # dot product adds scale x (cos(w du) + cos(w dv)) to the similarity (view.view_prior_features);
+            # 0 behind that camera. After the global descriptor, which stays a descriptor of content.
+            uv, depth = geometry.project(points, view_pose, view_K)
+            prior = view.view_prior_features(uv, image_hw) * (aux["point_valid"] & (depth > 0.05))[:, None]
+            point_desc = jnp.concatenate([point_desc, self.view_prior_scale * prior], -1)
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
-                             aux["num_dropped_points"], aux["num_dropped_voxels"])
+                             aux["num_dropped_points"], aux["num_dropped_voxels"], view_grid, view_uv)
 
-    def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array,
-                         image_global: jax.Array | None = None) -> jax.Array:
+    def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array, image_global: jax.Array | None = None,
+                         view_grid: jax.Array | None = None, view_uv: jax.Array | None = None) -> jax.Array:
+        if self.config.point.get("view_cross_layers", 0) > 0:
+            point_desc, patch_desc = self.cross_descriptors(point_desc, patch_desc, view_grid, view_uv)
         return self.classifier(point_desc, patch_desc, context=image_global)
+
+    def cross_descriptors(self, point_desc: jax.Array, patch_desc: jax.Array, view_grid: jax.Array | None,
+                          view_uv: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+        """model.point.view_cross_layers: the query's patches and the submap's rendered view attend to each
+        other (heads.ViewCrossAttention); the view's update, read at each point's projection there, is
+        added to the point's descriptor, the query's to its patches' (content dimensions, re-normalised;
+        the view prior's dimensions stay). Both updates are 0 at initialisation."""
+        if view_grid is None or view_uv is None:
+            raise ValueError("model.point.view_cross_layers > 0: classify_patches needs the submap's view_grid and "
+                             "view_uv (PointEncoding.view_grid / view_uv, stored in the database)")
+        dim = view_grid.shape[-1]
+        image_hw = tuple(self.config.image_hw)
+        grid_hw = self.patch_grid(image_hw)
+        delta_view, delta_query = self.view_cross(view_grid.astype(jnp.float32), patch_desc[:, :dim], grid_hw,
+                                                  grid_hw)  # queries are resized to the model's image size
+        sampled = view.sample_grid(delta_view.reshape(*grid_hw, dim), view_uv.astype(jnp.float32), self.stride)
+        present = jnp.any(point_desc != 0, axis=-1, keepdims=True)  # invalid points stay 0
+        content = l2_normalize(point_desc[:, :dim] + sampled) * present
+        point_desc = jnp.concatenate([content, point_desc[:, dim:]], -1)
+        patch_desc = jnp.concatenate([l2_normalize(patch_desc[:, :dim] + delta_query), patch_desc[:, dim:]], -1)
+        return point_desc, patch_desc
 
     def pixel_features(self, patch_desc: jax.Array, r: jax.Array) -> jax.Array:
         return self.pixel_mlp(patch_desc, r)
@@ -191,7 +242,8 @@ class EP2PLoc(nn.Module):
         pixel features at the patch centres f[P, D], weights f[M, 2] for the first patch)."""
         image_enc = self.encode_image(image)
         point_enc = self.encode_points(points, valid, jnp.zeros_like(points), jnp.eye(4), jnp.eye(3))
-        logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc)
+        logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc,
+                                       point_enc.view_grid, point_enc.view_uv)
         pixel_desc = self.pixel_features(image_enc.patch_desc, jnp.zeros(image_enc.patch_desc.shape[:1] + (2,)))
         weights = self.pnp_weights(point_enc.point_desc, jnp.broadcast_to(pixel_desc[0], point_enc.point_desc.shape))
         return image_enc, point_enc, logits, pixel_desc, weights
