@@ -260,6 +260,8 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         retrieved = [int(i) + (index if registration else 0) for i in out.retrieved]
         pose = localize_lib.world_pose_f64(out.pose_local, source.centroid[int(out.retrieved[0])])
         position_err, rotation_err = (float(e) for e in geometry.pose_errors(pose, entry.pose_cw))
+        if pose_files.rotation_deviation(pose[:3, :3]) > pose_files.MAX_ROTATION_DEVIATION:
+            position_err, rotation_err = float("inf"), 180.0  # a failed solve's matrix is no pose: a failure
         reported.append(pose_files.reported_pose(pose, source.pose_cw[int(out.retrieved[0])]))
         accuracies = _point_accuracies(out, label_fn, source, entry.pose_cw, K,
                                        benchmark.load_submap(entry.pointcloud_path), config.model.num_points)
