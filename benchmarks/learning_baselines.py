@@ -24,6 +24,7 @@ class Pair(NamedTuple):
     point_desc: np.ndarray  # f[M, D] the database's point descriptors
     view_grid: np.ndarray  # the database's rendered-view tokens and projections (model.point.view_cross_layers)
     view_uv: np.ndarray
+    coverage: float  # share of the query's view this submap covers (evaluate.view_coverage)
 
 
 def _baseline_pairs(config, workdir: str, step: int | None = None):
@@ -71,7 +72,8 @@ def _baseline_pairs(config, workdir: str, step: int | None = None):
         yield Pair(np.asarray(db.points[best]), db.valid[best] & (label[0] > 0), label[0], point_colours, pixels,
                    evaluate._local_pose(db.pose_cw[best], db.centroid[best]), db.K[best], np.asarray(db.valid[best]),
                    evaluate._local_pose(entry.pose_cw, db.centroid[best]), K,
-                   np.asarray(db.point_desc[best], np.float32), db.view_grid[best], db.view_uv[best])
+                   np.asarray(db.point_desc[best], np.float32), db.view_grid[best], db.view_uv[best],
+                   float(coverage[index, best]))
 
 
 def _score(ranked: np.ndarray, label: np.ndarray) -> tuple[int, int]:

@@ -12,9 +12,14 @@ the share of pairs within (0.1 m, 1 deg), (0.25 m, 2 deg), (1 m, 5 deg) of the t
 
   simulated   the in-image points, each at its true patch with probability p (--correct), else at a
               uniformly random patch: the patch top-1 accuracy at which patch centres localize;
+  guided      `guided_pose`: from the database view's own pose, rounds of matching with a shrinking
+              prior around the current projection (the classifier's full patch distribution) and
+              a re-solve;
   model       the checkpoint's classifier: the --selected points most likely in the image, each at
-              its most likely patch ("model"), or the truly in-image points at their most likely
-              patch ("model, true visibility"); with the share of selected points at their true patch.
+              its most likely patch ("model, top N"), the --selected points whose most likely patch is
+              most probable ("by match": p(in image) p(patch | in image)), or the truly in-image
+              points at their most likely patch ("model, true visibility"); with the share of
+              selected points at their true patch.
 
 Prints a table, writes JSON (default benchmarks/results/patch_pnp_<workdir name>.json).
 """
@@ -65,6 +70,29 @@ def ransac_pose(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px: f
     return pose
 
 
+GUIDED_SIGMAS_PX = (48.0, 32.0, 24.0, 16.0, 12.0, 8.0)
+
+
+def guided_pose(x3d: np.ndarray, log_patch: np.ndarray, centres: np.ndarray, start: np.ndarray, K: np.ndarray,
+                seed: int) -> np.ndarray:
+    """Matching guided by a pose, from the database view's: each round every point takes the patch that
+    maximises log p(patch | in image) - d^2 / (2 sigma^2), d = the distance of the patch centre from the
+    point's projection under the current pose, then EPnP + RANSAC + LM on those centres; sigma shrinks
+    over GUIDED_SIGMAS_PX. log_patch f[N, P], centres f[P, 2], start T_cw f[4, 4]."""
+    pose = np.asarray(start, np.float64)
+    for sigma in GUIDED_SIGMAS_PX:
+        camera = x3d @ pose[:3, :3].T + pose[:3, 3]
+        uv = camera[:, :2] / np.maximum(camera[:, 2:], 1e-3) @ np.diag(K[:2, :2].diagonal()).T + K[:2, 2]
+        uv = np.where(camera[:, 2:] > 1e-3, uv, 1e6)
+        distance2 = ((uv[:, None, :] - centres[None]) ** 2).sum(-1)
+        guess = np.argmax(log_patch - distance2 / (2.0 * sigma ** 2), axis=1)
+        estimate = ransac_pose(x3d, centres[guess], K, max(sigma / 2.0, 8.0), seed)
+        if not np.all(np.isfinite(estimate)):
+            break
+        pose = estimate
+    return pose
+
+
 def patch_centres(stride: int, grid_hw: tuple[int, int]) -> np.ndarray:
     """Pixel centres f[1 + P, 2] of the patch classes (row 0, "not in image", unused)."""
     rows, cols = np.meshgrid(np.arange(grid_hw[0]), np.arange(grid_hw[1]), indexing="ij")
@@ -87,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--correct", default="0.02,0.05,0.1,0.15,0.2,0.3,0.5",
                         help="simulated shares of in-image points at their true patch")
     parser.add_argument("--selected", default="128,256,512", help="points the model part keeps, most likely in the image")
+    parser.add_argument("--guided_points", type=int, default=512, help="points of the guided matching")
     parser.add_argument("--threshold_px", type=float, default=12.0, help="RANSAC inlier threshold (px)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
@@ -120,12 +149,14 @@ def main(argv: list[str] | None = None) -> int:
         image = model.apply(params, pixels, method=EP2PLoc.encode_image)
         logits = model.apply(params, point_desc, image.patch_desc, image.global_desc, view_grid if crossed else None,
                              view_uv if crossed else None, method=EP2PLoc.classify_patches)
-        return 1.0 - jax.nn.softmax(logits, -1)[:, 0], jax.numpy.argmax(logits[:, 1:], -1) + 1
+        probs = jax.nn.softmax(logits, -1)
+        return (1.0 - probs[:, 0], jax.numpy.argmax(logits[:, 1:], -1) + 1, jax.numpy.max(probs[:, 1:], -1),
+                jax.nn.log_softmax(logits[:, 1:], -1))
 
     rng = np.random.default_rng(0)
     errors: dict[str, list] = {}
     right: dict[str, list] = {}
-    pairs = 0
+    pairs, per_pair = 0, []
     for pair in baselines._baseline_pairs(config, args.workdir, step):
         pairs += 1
         inside = np.flatnonzero(pair.inside)
@@ -136,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                 pose = ransac_pose(pair.points[inside], centres[guess], pair.query_K, args.threshold_px, pairs, refine)
                 name = f"simulated {share:g}" + (", LM" if refine else "")
                 errors.setdefault(name, []).append(pose_error(pose, pair.query_pose))
-        p_in, best = jax.device_get(classify(params, pair.pixels.astype(np.float32), pair.point_desc,
+        p_in, best, confidence, log_patch = jax.device_get(classify(params, pair.pixels.astype(np.float32), pair.point_desc,
                                                  pair.view_grid, pair.view_uv))
         candidates = np.flatnonzero(pair.valid)
         order = candidates[np.argsort(-p_in[candidates], kind="stable")]
@@ -145,8 +176,23 @@ def main(argv: list[str] | None = None) -> int:
             pose = ransac_pose(pair.points[chosen], centres[best[chosen]], pair.query_K, args.threshold_px, pairs)
             errors.setdefault(f"model, top {count}", []).append(pose_error(pose, pair.query_pose))
             right.setdefault(f"model, top {count}", []).append(float(np.mean(best[chosen] == pair.label[chosen])))
+        by_confidence = candidates[np.argsort(-confidence[candidates], kind="stable")]
+        for count in selected:  # the points whose best patch is most probable (distinctive ones)
+            chosen = by_confidence[:count]
+            pose = ransac_pose(pair.points[chosen], centres[best[chosen]], pair.query_K, args.threshold_px, pairs)
+            errors.setdefault(f"model, top {count} by match", []).append(pose_error(pose, pair.query_pose))
+            right.setdefault(f"model, top {count} by match", []).append(float(np.mean(best[chosen] == pair.label[chosen])))
+        errors.setdefault("database view's own pose", []).append(pose_error(pair.view_pose, pair.query_pose))
+        chosen = order[:args.guided_points]
+        pose = guided_pose(pair.points[chosen], log_patch[chosen], centres[1:], pair.view_pose, pair.query_K, pairs)
+        errors.setdefault(f"model, guided, top {args.guided_points}", []).append(pose_error(pose, pair.query_pose))
+        pose = guided_pose(pair.points[inside], log_patch[inside], centres[1:], pair.view_pose, pair.query_K, pairs)
+        errors.setdefault("model, guided, true visibility", []).append(pose_error(pose, pair.query_pose))
         pose = ransac_pose(pair.points[inside], centres[best[inside]], pair.query_K, args.threshold_px, pairs)
         errors.setdefault("model, true visibility", []).append(pose_error(pose, pair.query_pose))
+        per_pair.append({"coverage": pair.coverage, "in_image": int(len(inside)),
+                         "top1_in_image": float(np.mean(best[inside] == pair.label[inside])) if len(inside) else 0.0,
+                         "error_m_deg": errors[f"model, top {selected[0]}"][-1]})
         right.setdefault("model, true visibility", []).append(
             float(np.mean(best[inside] == pair.label[inside])) if len(inside) else 0.0)
 
@@ -159,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
             row["selected_at_true_patch"] = 100.0 * float(np.mean(right[name]))
         rows.append(row)
     result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "threshold_px": args.threshold_px,
-              "patches": num_patches, "rows": rows, "seconds": time.perf_counter() - start}
+              "patches": num_patches, "rows": rows, "per_pair": per_pair, "seconds": time.perf_counter() - start}
     print(f"EPnP + RANSAC on patch centres, {pairs} held-out pairs of {args.workdir} (step {step}; "
           f"{num_patches} patches, threshold {args.threshold_px:g} px)")
     header = ("setting", "at true patch", "0.1m 1deg", "0.25m 2deg", "1m 5deg", "median m", "median deg")
@@ -168,6 +214,12 @@ def main(argv: list[str] | None = None) -> int:
         values = (row.get("selected_at_true_patch", float("nan")), row["0.1m_1deg"], row["0.25m_2deg"], row["1m_5deg"],
                   row["median_position_m"], row["median_rotation_deg"])
         print(f"{row['setting']:>24s} | " + " | ".join(f"{v:13.2f}" for v in values))
+    print("model, true visibility, by the pair's coverage of the query view:")
+    for low, high in ((0.25, 0.4), (0.4, 0.55), (0.55, 0.7), (0.7, 1.01)):
+        chosen = [p for p in per_pair if low <= p["coverage"] < high]
+        if chosen:
+            print(f"  coverage {low:.2f}-{min(high, 1.0):.2f}: {len(chosen):3d} pairs, best patch of in-image points "
+                  f"{100.0 * np.mean([p['top1_in_image'] for p in chosen]):5.1f} % (mean over pairs)")
     name = os.path.basename(os.path.normpath(args.workdir))
     write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"patch_pnp_{name}.json"), result)
     return 0
