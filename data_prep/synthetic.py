@@ -10,11 +10,18 @@ cut into submaps with the official rules of data_prep.common.
 Output: DIR/<area>/{image,depth,pointcloud}/<name>.{png,png,npy}, DIR/<area>/map.npy,
 DIR/files/<area>_{train,test}.txt, DIR/benchmark.json (written last: its presence means the
 benchmark is complete). Deterministic for a seed, whatever the number of workers.
+
+Resumable: DIR/generation.json (preset, seed, format) is written before the first area and
+DIR/<area>/summary.json when an area is whole; the same command on an interrupted folder keeps
+the finished areas and regenerates the others (identical to an uninterrupted run), and
+--overwrite may clear such a folder. Workers die with the main process (Linux: a parent-death
+signal), so a killed generator leaves nothing running and writing.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import multiprocessing
 import os
@@ -236,16 +243,41 @@ def generate_area(preset_name: str, seed: int, area_index: int, out_dir: str, pr
             raise RuntimeError(f"area {name}: no usable {which} views (seed {seed}); the preset's "
                                "scene or camera parameters need adjusting")
         common.write_split(out_dir, SPLIT_DIR, name, which, entries[which])
-    return {"name": name, "role": area_role(preset, area_index), "num_train": len(entries["train"]),
-            "num_test": len(entries["test"]), "num_map_points": int(len(map_points)),
-            "num_rooms": 0 if preset.outdoor else len(scene.rooms), "num_triangles": int(len(scene.faces))}
+    summary = {"name": name, "role": area_role(preset, area_index), "num_train": len(entries["train"]),
+               "num_test": len(entries["test"]), "num_map_points": int(len(map_points)),
+               "num_rooms": 0 if preset.outdoor else len(scene.rooms), "num_triangles": int(len(scene.faces))}
+    atomic_write_json(area_dir / AREA_SUMMARY, summary)  # last: the area is whole (resumable generation)
+    return summary
 
 
 # ----------------------------------------------------------------------------- whole benchmark
 
+AREA_SUMMARY = "summary.json"  # <area>/summary.json: written when the area is whole
+IN_PROGRESS = "generation.json"  # DIR/generation.json: an unfinished generation's settings
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent():
+    """Ask the kernel for SIGTERM when the parent dies (Linux; elsewhere a no-op), so that a
+    SIGKILLed generator leaves no worker or manager process behind."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        except (OSError, AttributeError):
+            pass
+        if os.getppid() == 1:  # the parent died before the request: go now
+            os._exit(1)
+
+
 def _worker_init():
     # Pool.terminate() sends SIGTERM: turn it into an exception so atomic writes clean up.
     signal.signal(signal.SIGTERM, _raise_interrupt)
+    _die_with_parent()
+
+
+def _manager_init():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the main process, which shuts it down
+    _die_with_parent()
 
 
 def _raise_interrupt(signum, frame):
@@ -257,22 +289,59 @@ def _remove_temporaries(out_dir: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def _prepare_output(out_dir: Path, overwrite: bool) -> None:
+def _settings(preset_name: str, seed: int) -> dict:
+    return {"generator": "data_prep.synthetic", "preset": preset_name, "seed": int(seed),
+            "format_version": FORMAT_VERSION}
+
+
+def _prepare_output(out_dir: Path, overwrite: bool, preset_name: str, seed: int) -> bool:
+    """Make out_dir ready; True when it resumes an interrupted generation of the same settings."""
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--out {out_dir} exists and is not a directory")
+    marker = out_dir / IN_PROGRESS
     if out_dir.is_dir() and any(out_dir.iterdir()):
+        previous = out_dir / "benchmark.json"
+        unfinished = marker.is_file() and not previous.is_file()
+        if unfinished and not overwrite:
+            stored = json.loads(marker.read_text())
+            if stored != _settings(preset_name, seed):
+                raise ValueError(f"--out {out_dir} holds an unfinished generation of preset {stored.get('preset')!r}, "
+                                 f"seed {stored.get('seed')} (format {stored.get('format_version')}): rerun that "
+                                 f"command to finish it, or pass --overwrite to start this one")
+            return True
         if not overwrite:
             raise ValueError(f"--out {out_dir} is not empty (pass --overwrite to regenerate it)")
-        previous = out_dir / "benchmark.json"
-        if not previous.is_file():
+        if previous.is_file():
+            areas = [area["name"] for area in json.loads(previous.read_text())["areas"]]
+        elif unfinished:
+            stored = json.loads(marker.read_text())
+            areas = area_names(PRESETS[stored["preset"]]) if stored.get("preset") in PRESETS else []
+        else:
             raise ValueError(f"--out {out_dir} is not empty and holds no benchmark.json; refusing to "
                              "delete files this generator did not write")
         # The marker goes first, so a half-regenerated folder never looks complete.
-        areas = [area["name"] for area in json.loads(previous.read_text())["areas"]]
-        previous.unlink()
+        if previous.is_file():
+            previous.unlink()
         for name in areas + [SPLIT_DIR]:
             shutil.rmtree(out_dir / name, ignore_errors=True)
+        marker.unlink(missing_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
+    return False
+
+
+def _finished_areas(out_dir: Path, preset: Preset) -> dict:
+    """{area index: summary} of the areas an interrupted run completed; the others are cleared
+    (their folders and split files), so they are regenerated from scratch."""
+    done = {}
+    for index, name in enumerate(area_names(preset)):
+        summary = out_dir / name / AREA_SUMMARY
+        if summary.is_file():
+            done[index] = json.loads(summary.read_text())
+            continue
+        shutil.rmtree(out_dir / name, ignore_errors=True)
+        for which in ("train", "test"):
+            (out_dir / SPLIT_DIR / f"{name}_{which}.txt").unlink(missing_ok=True)
+    return done
 
 
 def generate(out_dir, preset_name: str = "default", seed: int = 0, workers: int | None = None,
@@ -284,41 +353,50 @@ def generate(out_dir, preset_name: str = "default", seed: int = 0, workers: int 
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     preset = PRESETS[preset_name]
     out_dir = Path(out_dir)
-    _prepare_output(out_dir, overwrite)
-    workers = min(preset.num_areas, workers or os.cpu_count() or 1)
+    resuming = _prepare_output(out_dir, overwrite, preset_name, int(seed))
+    done = _finished_areas(out_dir, preset) if resuming else {}
+    if resuming and show_progress:
+        print(f"resuming the unfinished generation in {out_dir}: {len(done)} of {preset.num_areas} areas kept",
+              file=sys.stderr)
+    atomic_write_json(out_dir / IN_PROGRESS, _settings(preset_name, int(seed)))
+    todo = [i for i in range(preset.num_areas) if i not in done]
+    workers = max(1, min(len(todo), workers or os.cpu_count() or 1))
     start = time.time()
     try:
-        summaries = _run_areas(preset_name, int(seed), out_dir, workers, show_progress)
+        summaries = list(done.values()) + _run_areas(preset_name, int(seed), out_dir, workers, show_progress, todo)
     except BaseException:
         _remove_temporaries(out_dir)
         raise
     summaries.sort(key=lambda summary: area_names(preset).index(summary["name"]))
     metadata = _metadata(preset_name, int(seed), summaries)
     atomic_write_json(out_dir / "benchmark.json", metadata)
+    (out_dir / IN_PROGRESS).unlink(missing_ok=True)
     if show_progress:
         print(f"wrote {metadata['counts']['images']} views in {len(summaries)} areas to {out_dir} "
               f"in {time.time() - start:.1f} s", file=sys.stderr)
     return metadata
 
 
-def _run_areas(preset_name, seed, out_dir, workers, show_progress):
+def _run_areas(preset_name, seed, out_dir, workers, show_progress, todo):
+    from multiprocessing.managers import SyncManager
+
     from tqdm import tqdm
 
-    preset = PRESETS[preset_name]
     bar = tqdm(total=None, desc=f"synthetic/{preset_name}", unit="view", disable=not show_progress)
-    if workers <= 1:
+    if workers <= 1 or len(todo) <= 1:
         progress = _BarQueue(bar)
-        summaries = [generate_area(preset_name, seed, i, str(out_dir), progress) for i in range(preset.num_areas)]
+        summaries = [generate_area(preset_name, seed, i, str(out_dir), progress) for i in todo]
         bar.close()
         return summaries
     # 'spawn': workers never inherit a (possibly initialised, multithreaded) JAX runtime.
     context = multiprocessing.get_context("spawn")
-    with context.Manager() as manager:
+    manager = SyncManager(ctx=context)
+    manager.start(_manager_init)
+    with manager:
         progress = manager.Queue()
         pool = context.Pool(workers, initializer=_worker_init)
         try:
-            pending = [pool.apply_async(generate_area, (preset_name, seed, i, str(out_dir), progress))
-                       for i in range(preset.num_areas)]
+            pending = [pool.apply_async(generate_area, (preset_name, seed, i, str(out_dir), progress)) for i in todo]
             while not all(result.ready() for result in pending):
                 _drain(progress, bar, timeout=0.2)
             _drain(progress, bar, timeout=0.0)
@@ -413,7 +491,8 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: no benchmark.json written; completed files are whole", file=sys.stderr)
+        print("interrupted: no benchmark.json written; completed files are whole, and the same command "
+              "resumes (finished areas are kept)", file=sys.stderr)
         return 130
     return 0
 

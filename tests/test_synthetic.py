@@ -170,7 +170,10 @@ def test_generation_is_deterministic_and_seed_sensitive(tiny, tmp_path):
     assert (other / "files" / "area_1_train.txt").read_text() != (root / "files" / "area_1_train.txt").read_text()
 
 
-def test_interrupted_run_leaves_no_partial_files(tmp_path):
+def test_interrupted_run_leaves_no_partial_files_and_the_same_command_resumes_it(tiny, tmp_path, capsys):
+    """Ctrl-C mid-generation: no torn file and no benchmark.json; another preset or seed on that
+    folder is refused naming the unfinished one; the same command finishes it, keeping the areas
+    already whole, and the result is byte for byte the uninterrupted generation (`tiny`)."""
     out = tmp_path / "interrupted"
     # Ctrl-C handling restored in the child before the generator runs: a test run started in the
     # background (`nohup ... &`) inherits SIGINT ignored, and Python then never raises KeyboardInterrupt
@@ -198,6 +201,65 @@ def test_interrupted_run_leaves_no_partial_files(tmp_path):
     # Split files are only written whole, after all of an area's views.
     for split in (out / "files").glob("*.txt") if (out / "files").exists() else []:
         assert all(len(line.split()) == 27 for line in split.read_text().splitlines())
+    assert (out / synthetic.IN_PROGRESS).is_file()
+    kept = {p.parent.name: p.stat().st_mtime_ns for p in out.glob(f"*/{synthetic.AREA_SUMMARY}")}
+    assert synthetic.main(["--out", str(out), "--preset", "tiny", "--seed", "1"]) == 2
+    assert "unfinished generation of preset 'tiny', seed 0" in capsys.readouterr().err
+    assert synthetic.main(["--out", str(out), "--preset", "tiny", "--workers", "2"]) == 0
+    assert not (out / synthetic.IN_PROGRESS).exists() and (out / "benchmark.json").is_file()
+    for name, mtime in kept.items():  # finished areas were not regenerated
+        assert (out / name / synthetic.AREA_SUMMARY).stat().st_mtime_ns == mtime
+    root = tiny[0]
+    expected = sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+    assert sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file()) == expected
+    for relative in expected:
+        assert (out / relative).read_bytes() == (root / relative).read_bytes(), relative
+
+
+def _children(pid: int) -> set[int]:
+    """Every descendant process of pid (Linux /proc)."""
+    parents = {}
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line)
+        except OSError:
+            continue
+        parents[int(status.parent.name)] = int(fields.get("PPid", "0").strip())
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def test_workers_die_with_a_killed_generator(tmp_path):
+    """SIGKILL of the generator's main process (no chance to clean up): its pool workers and its
+    manager exit too instead of running on and writing."""
+    out = tmp_path / "killed"
+    process = subprocess.Popen([sys.executable, "-m", "data_prep.synthetic", "--out", str(out), "--preset", "tiny",
+                                "--workers", "2"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    children: set[int] = set()
+    while time.time() < deadline and process.poll() is None:
+        children = _children(process.pid)
+        if len(children) >= 3 and list(out.rglob("*.png")):  # manager, two workers (+ resource tracker)
+            break
+        time.sleep(0.05)
+    assert process.poll() is None and len(children) >= 3, "the workers did not start in time"
+    process.kill()
+    process.wait(timeout=10)
+    deadline = time.time() + 20
+    while time.time() < deadline and any(Path(f"/proc/{pid}").exists() for pid in children):
+        time.sleep(0.1)
+    alive = []
+    for pid in children:
+        try:
+            state = [line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("State")]
+        except OSError:
+            continue
+        if state and "Z" not in state[0]:  # a zombie has exited (its parent, our child, is gone)
+            alive.append(pid)
+    assert not alive, f"processes still running after the generator was killed: {alive}"
 
 
 def test_command_line_rejects_bad_arguments(tmp_path, capsys):

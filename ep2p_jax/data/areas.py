@@ -32,12 +32,15 @@ def ensure_benchmark(config: ml_collections.ConfigDict) -> None:
     """The embedded default generates its synthetic benchmark when it is missing; real-data
     configs fail with the preparation command to run."""
     root, split_dir = config.data.root, config.data.split_dir
-    if os.path.isdir(os.path.join(root, split_dir)):
+    if config.data.synthetic_preset and os.path.isfile(os.path.join(root, "benchmark.json")):
+        return  # complete (written last by the generator)
+    if not config.data.synthetic_preset and os.path.isdir(os.path.join(root, split_dir)):
         return
     if not config.data.synthetic_preset:
         hint = f"; prepare it with: {config.data.prepare_command}" if config.data.prepare_command else ""
         raise FileNotFoundError(f"benchmark not found: {os.path.join(root, split_dir)} does not exist{hint}")
     from data_prep import synthetic  # only the embedded default reaches back to generation
 
+    # a folder an interrupted generation left is resumed (data_prep.synthetic: finished areas kept)
     print(f"generating the synthetic benchmark (preset {config.data.synthetic_preset}) in {root}", flush=True)
     synthetic.generate(root, config.data.synthetic_preset, config.seed, None, False)
