@@ -67,6 +67,8 @@ class Preset:
     street_length_m: tuple = (0.0, 0.0)  # outdoor
     lidar: tuple = (24, 512, 3.0)  # outdoor: beams, azimuth steps, metres between scans
     block_size_m: float = 2.0  # BlockIndex pre-filter block
+    decorations: tuple = (1, 5)  # indoor: posters / boards per room, [low, high) (synthetic_scene)
+    decorated_walls: int = 2  # indoor: 2 = the east / west walls, 4 = every wall
 
 
 def _focal(width: int, horizontal_fov_deg: float) -> float:
@@ -81,6 +83,11 @@ PRESETS = {
     # points; 65 deg field of view, close to 2D-3D-S's.
     "default": Preset(False, 5, 1, (128, 128), _focal(128, 65.0), 4096, 10.0, 4000.0,
                       rooms=(5, 8), frames_per_station=20, m2_per_station=5.0),
+    # The default with 3-4x the posters and boards, on every wall: more distinctive texture per view
+    # (issue #15: how much the bare walls of `default` hold the point-to-patch matching back).
+    "textured": Preset(False, 5, 1, (128, 128), _focal(128, 65.0), 4096, 10.0, 4000.0,
+                       rooms=(5, 8), frames_per_station=20, m2_per_station=5.0, decorations=(6, 14),
+                       decorated_walls=4),
     # KITTI analogue: 96x320 is KITTI's 376x1241 scaled by 0.258 (fx 718 -> 185, 81 deg).
     "outdoor": Preset(True, 6, 1, (96, 320), 185.0, 4096, 30.0, 0.0,
                       street_length_m=(120.0, 180.0), block_size_m=8.0),
@@ -177,7 +184,8 @@ def generate_area(preset_name: str, seed: int, area_index: int, out_dir: str, pr
     if preset.outdoor:
         scene = synthetic_scene.build_street(rng, rng.uniform(*preset.street_length_m))
     else:
-        scene = synthetic_scene.build_indoor_area(rng, int(rng.integers(preset.rooms[0], preset.rooms[1] + 1)))
+        scene = synthetic_scene.build_indoor_area(rng, int(rng.integers(preset.rooms[0], preset.rooms[1] + 1)),
+                                                  preset.decorations, preset.decorated_walls)
     intersector = synthetic_render.make_intersector(scene)
     if preset.outdoor:
         map_points, map_triangles = synthetic_scan.street_map(scene, intersector, rng, *preset.lidar)

@@ -259,9 +259,12 @@ def _furnish(builder, room: Room, doors_xy, count, rng):
         room.obstacles.append(footprint)
 
 
-def build_indoor_area(rng: np.random.Generator, num_rooms: int) -> Scene:
+def build_indoor_area(rng: np.random.Generator, num_rooms: int, decorations: tuple = (1, 5),
+                      decorated_walls: int = 2) -> Scene:
     """An office-like floor: a corridor along x with rooms on both sides, doors into the
-    corridor, windows on outer walls, furnished rooms, a ceiling light per room."""
+    corridor, windows on outer walls, furnished rooms, a ceiling light per room; each room
+    gets rng.integers(*decorations) posters on its east / west walls (decorated_walls = 2) or
+    on all four (4)."""
     builder = SceneBuilder(rng)
     height = rng.uniform(2.6, 3.2)
     corridor_width = rng.uniform(1.6, 2.6)
@@ -300,7 +303,7 @@ def build_indoor_area(rng: np.random.Generator, num_rooms: int) -> Scene:
             _room_shell(builder, rect, height, wall, openings)
             _floor_and_ceiling(builder, rect, height, builder.random_material(floor_kinds, scale_range=(0.3, 0.8)))
             builder.lights.append([(rect[0] + rect[2]) / 2, (rect[1] + rect[3]) / 2, height - 0.05])
-            _decorate_walls(builder, rect, int(rng.integers(1, 5)), rng)
+            _decorate_walls(builder, rect, int(rng.integers(*decorations)), rng, decorated_walls)
             _furnish(builder, room, [door_xy], int(np.clip(width * depth / 3.5, 2, 9)), rng)
             builder.rooms.append(room)
             x += width
@@ -325,11 +328,21 @@ def build_indoor_area(rng: np.random.Generator, num_rooms: int) -> Scene:
     return builder.build(sun_direction=rng.normal([0.3, 0.2, 1.0], 0.2))
 
 
-def _decorate_walls(builder, rect, count, rng):
+def _decorate_walls(builder, rect, count, rng, walls: int = 2):
     """Posters, pictures and boards on the east/west walls (doors and windows are on the
-    others), so that large wall areas carry distinctive texture."""
+    others), so that large wall areas carry distinctive texture; walls = 4 puts every other one
+    on the north / south walls (where they may cover a door or window: a board in front of it)."""
     x0, y0, x1, y1 = rect
-    for _ in range(count):
+    for index in range(count):
+        if walls == 4 and index % 2 == 1:
+            width, tall = rng.uniform(0.4, 1.4), rng.uniform(0.4, 1.0)
+            centre_x = rng.uniform(x0 + 0.3 + width / 2, max(x0 + 0.31 + width / 2, x1 - 0.3 - width / 2))
+            bottom = rng.uniform(0.9, 1.6)
+            material = builder.random_material([PATCHWORK, TILES, PAINT], scale_range=(0.05, 0.25))
+            wall_y = y0 + WALL_THICKNESS if rng.random() < 0.5 else y1 - WALL_THICKNESS - 0.02
+            builder.box([centre_x - width / 2, wall_y, bottom], [centre_x + width / 2, wall_y + 0.02, bottom + tall],
+                        material)
+            continue
         width, tall = rng.uniform(0.4, 1.4), rng.uniform(0.4, 1.0)
         centre_y = rng.uniform(y0 + 0.3 + width / 2, max(y0 + 0.31 + width / 2, y1 - 0.3 - width / 2))
         bottom = rng.uniform(0.9, 1.6)
