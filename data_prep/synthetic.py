@@ -1,7 +1,7 @@
 """Synthetic benchmark generator, the embedded default: procedural indoor areas (2D-3D-S
 analogue) or streets (KITTI analogue), rendered and written in the benchmark format.
 
-    python -m data_prep.synthetic --out DIR [--preset tiny|default|outdoor] [--seed N] [--preview DIR]
+    python -m data_prep.synthetic --out DIR [--preset tiny|default|textured|outdoor] [--seed N] [--preview DIR]
 
 Scenes are triangle meshes (synthetic_scene), maps come from simulated scanners
 (synthetic_scan), images and depth from ray casting (synthetic_render); views are sampled and
