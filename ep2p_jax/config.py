@@ -160,6 +160,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     heads_count = int(config.model.heads.cross_attention_heads)
     need(heads_count == 0 or config.model.descriptor_dim % heads_count == 0, "model.heads.cross_attention_heads",
          f"a divisor of model.descriptor_dim ({config.model.descriptor_dim})")
+    need(config.eval.match_by in ("in_image", "match"), "eval.match_by", "'in_image' or 'match'")
+    need(config.eval.ransac_threshold_px > 0, "eval.ransac_threshold_px", "> 0 pixels")
     point = config.model.point
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
     need(int(point.view_cross_layers) == 0 or point.view_image, "model.point.view_cross_layers",
@@ -281,6 +283,11 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.pnp = "learned"  # 'learned' | 'epnp_ransac' (paper table 3)
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
+    # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in
+    # the image first; "match": every point at its best patch, ranked by p(in image) p(patch | in image)
+    # (the most probable matches: benchmarks/patch_pnp.py)
+    config.eval.match_by = "in_image"
+    config.eval.ransac_threshold_px = 2.0  # eval.pnp=epnp_ransac inlier threshold (localize.INLIER_THRESHOLD_PX)
     config.eval.after_training = False  # True: `ep2p_jax.train` then evaluates (experiments/synthetic.py)
     return config
 

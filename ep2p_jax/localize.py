@@ -131,16 +131,17 @@ def solve_learned(x2d, x3d, w2d, valid, K, huber_delta: float):
     return pose, result.cost, result.success & enough
 
 
-def epnp_ransac(x2d: np.ndarray, x3d: np.ndarray, valid: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, int]:
-    """OpenCV EPnP + RANSAC (the paper's table 3 ablation) on the host: (pose f64[4, 4], inliers);
-    NaN pose and 0 inliers when it fails or has fewer than MIN_CORRESPONDENCES points."""
+def epnp_ransac(x2d: np.ndarray, x3d: np.ndarray, valid: np.ndarray, K: np.ndarray,
+                threshold_px: float = INLIER_THRESHOLD_PX) -> tuple[np.ndarray, int]:
+    """OpenCV EPnP + RANSAC (the paper's table 3 ablation) on the host: (pose f64[4, 4], inliers
+    within threshold_px); NaN pose and 0 inliers when it fails or has fewer than MIN_CORRESPONDENCES points."""
     valid = np.asarray(valid, bool)
     failed = (np.full((4, 4), np.nan), 0)
     if valid.sum() < MIN_CORRESPONDENCES:
         return failed
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
         np.asarray(x3d, np.float64)[valid], np.asarray(x2d, np.float64)[valid], np.asarray(K, np.float64), None,
-        iterationsCount=RANSAC_ITERATIONS, reprojectionError=INLIER_THRESHOLD_PX, confidence=0.999,
+        iterationsCount=RANSAC_ITERATIONS, reprojectionError=float(threshold_px), confidence=0.999,
         flags=cv2.SOLVEPNP_EPNP)
     if not ok or inliers is None:
         return failed
@@ -160,7 +161,8 @@ class Stages(NamedTuple):
     encode: Callable  # (params, pixels) -> ImageEncoding
     classify: Callable  # (params, point_desc f32[k, B, D], patch_desc, image global f32[G], view_grid
     #                      f[k, P, C], view_uv f[k, B, 2] (P = B = 0 without model.point.view_cross_layers))
-    #                      -> (class i32[k*B], p_in_image f32[k*B], best patch i32[k*B])
+    #                      -> (class i32[k*B], p_in_image f32[k*B], best patch i32[k*B],
+    #                          p(best patch) f32[k*B] = p(in image) p(best patch | in image))
     match: Callable  # (params, patch_desc, point_desc f32[k*B, D], class, p_in_image, valid)
     #                   -> (match_index i32[C], x2d f32[C, 2], w2d f32[C, 2], match_valid bool[C])
     solve: Callable  # (x2d, x3d, w2d, valid, K) -> (pose_local, cost, success)
@@ -185,12 +187,13 @@ def make_stages(model: EP2PLoc, huber_delta: float) -> Stages:
             logits = model.apply(params, desc, patch_desc, image_global, grid if crossed else None,
                                  uv if crossed else None, method=EP2PLoc.classify_patches)
             best = jnp.argmax(logits[:, 1:], -1).astype(jnp.int32) + 1
-            return jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - jax.nn.softmax(logits, -1)[:, 0], best
+            probs = jax.nn.softmax(logits, -1)
+            return jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - probs[:, 0], best, jnp.max(probs[:, 1:], -1)
         k = point_desc.shape[0]
         if view_grid is None:
             view_grid, view_uv = jnp.zeros((k, 0, 1)), jnp.zeros((k, 0, 2))
-        patch_class, in_image_prob, best_patch = jax.lax.map(one, (point_desc, view_grid, view_uv))
-        return patch_class.reshape(-1), in_image_prob.reshape(-1), best_patch.reshape(-1)
+        patch_class, in_image_prob, best_patch, best_prob = jax.lax.map(one, (point_desc, view_grid, view_uv))
+        return patch_class.reshape(-1), in_image_prob.reshape(-1), best_patch.reshape(-1), best_prob.reshape(-1)
 
     def match(params, patch_desc, point_desc, patch_class, in_image_prob, valid):
         candidate = valid & (patch_class > 0)
@@ -220,7 +223,8 @@ def make_stages(model: EP2PLoc, huber_delta: float) -> Stages:
     return Stages(encode, classify, match, solve)
 
 
-def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, counter: list) -> Callable:
+def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, counter: list,
+               match_by: str = "in_image") -> Callable:
     stages = make_stages(model, huber_delta)
 
     def core(params, query: Query, db: database_lib.DatabaseArrays) -> LocalizeOutput:
@@ -229,11 +233,15 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
         retrieved, global_dist = retrieve(image.global_desc, db, top_k)
         points, valid, point_desc = gather_retrieved(db, retrieved)
         k, budget = retrieved.shape[0], db.points.shape[1]
-        patch_class, in_image_prob, best_patch = stages.classify(params, point_desc.reshape(k, budget, -1),
-                                                                 image.patch_desc, image.global_desc,
-                                                                 db.view_grid[retrieved], db.view_uv[retrieved])
-        match_index, x2d, w2d, match_valid = stages.match(params, image.patch_desc, point_desc, patch_class,
-                                                          in_image_prob, valid)
+        patch_class, in_image_prob, best_patch, best_prob = stages.classify(
+            params, point_desc.reshape(k, budget, -1), image.patch_desc, image.global_desc, db.view_grid[retrieved],
+            db.view_uv[retrieved])
+        if match_by == "match":  # eval.match_by: every point at its best patch, the most probable matches first
+            match_class, match_score = best_patch, best_prob
+        else:  # the points classified into a patch, the most likely in the image first
+            match_class, match_score = patch_class, in_image_prob
+        match_index, x2d, w2d, match_valid = stages.match(params, image.patch_desc, point_desc, match_class,
+                                                          match_score, valid)
         x3d = points[match_index]
         K = query.K.astype(jnp.float32)
         if solver == "learned":
@@ -263,10 +271,11 @@ def _core(config: ml_collections.ConfigDict, solver: str):
     """The jitted core for a model config and settings, built once per process (tests and the
     evaluation share it); returns (core, trace counter)."""
     huber = huber_delta_at_test(config)
-    key = (config_lib.to_json(config.model), int(config.eval.top_k), solver, huber)
+    match_by = str(config.eval.match_by)
+    key = (config_lib.to_json(config.model), int(config.eval.top_k), solver, huber, match_by)
     if key not in _CORES:
         counter = [0]
-        _CORES[key] = (_make_core(EP2PLoc(config.model), int(config.eval.top_k), solver, huber, counter),
+        _CORES[key] = (_make_core(EP2PLoc(config.model), int(config.eval.top_k), solver, huber, counter, match_by),
                        counter)
     return _CORES[key]
 
@@ -307,7 +316,8 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
         if solver == "learned":
             return out
         out = jax.device_get(out)
-        pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K))
+        pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
+                                          float(config.eval.ransac_threshold_px))
         anchor = int(out.retrieved[0])
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
         return out._replace(pose=world_pose_f64(pose_local, centroid).astype(np.float32),

@@ -129,6 +129,45 @@ def test_localize_compiles_once_and_returns_consistent_outputs(setup, localize_f
     assert again.num_traces() == before
 
 
+def test_match_by_confidence_takes_the_most_probable_matches(setup, localize_fn):
+    """eval.match_by = "match": every valid point competes at its best patch, ranked by p(in image)
+    p(best patch | in image), recomputed here from the model's logits; the in_image reading only
+    takes points classified into a patch. eval.ransac_threshold_px reaches the EPnP solver."""
+    from ep2p_jax.models.ep2p import EP2PLoc
+
+    config, params, db, arrays = setup
+    crossed = config.copy_and_resolve_references()
+    with crossed.unlocked():
+        crossed.eval.match_by = "match"
+        crossed.eval.ransac_threshold_px = 12.0
+    by_match = localize.make_localize(crossed, params, "epnp_ransac")
+    model = EP2PLoc(config.model)
+    entry, query = next(_queries(config, 1))
+    out = by_match(query, arrays)
+    plain = jax.device_get(localize_fn(query, arrays))
+    assert np.array_equal(out.retrieved, plain.retrieved) and np.array_equal(out.patch_class, plain.patch_class)
+    image = model.apply(params, jnp.asarray(query.pixels), method=EP2PLoc.encode_image)
+    probs = np.concatenate([np.asarray(jax.nn.softmax(model.apply(
+        params, jnp.asarray(db.point_desc[i], jnp.float32), image.patch_desc, image.global_desc,
+        method=EP2PLoc.classify_patches), -1)) for i in out.retrieved])
+    valid = db.valid[out.retrieved].reshape(-1)
+    score = np.where(valid, probs[:, 1:].max(-1), -1.0)
+    chosen = out.match_index[out.match_valid]
+    assert len(chosen) == min(len(out.match_index), int(valid.sum()))  # not limited to class > 0
+    np.testing.assert_allclose(np.sort(score[chosen])[::-1], np.sort(score)[::-1][:len(chosen)], rtol=1e-4)
+    cells = out.best_patch.reshape(-1)[chosen] - 1  # each x2d lies in its point's best patch
+    stride, grid_w = model.stride, -(-config.model.image_hw[1] // model.stride)
+    np.testing.assert_array_equal(out.x2d[out.match_valid][:, 0] // stride, cells % grid_w)
+    np.testing.assert_array_equal(out.x2d[out.match_valid][:, 1] // stride, cells // grid_w)
+    if np.all(np.isfinite(out.pose_local)):  # the RANSAC inliers at 12 px, not 2 px
+        pose_local = np.asarray(out.pose_local, np.float64)
+        x3d = out.x3d[out.match_valid].astype(np.float64)
+        camera = x3d @ pose_local[:3, :3].T + pose_local[:3, 3]
+        uv = camera[:, :2] / camera[:, 2:] * np.diag(query.K)[:2] + np.asarray(query.K)[:2, 2]
+        within = np.linalg.norm(uv - out.x2d[out.match_valid], axis=1) < 12.0
+        assert abs(int(within.sum()) - int(out.inliers)) <= max(3, 0.05 * int(out.inliers))
+
+
 def test_bad_inputs_get_clear_errors(setup, localize_fn):
     config, _, db, arrays = setup
     _, query = next(_queries(config, 1))
