@@ -40,13 +40,13 @@ MIN_POINTS = 6
 
 
 def pose_error(pose: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(position error m, rotation error deg) of T_cw f[4, 4] against the truth (docs/design.md 2)."""
+    """(position error m, rotation error deg) of T_cw f[4, 4] against the truth (geometry.pose_errors;
+    a failed solve = (inf, 180) as in the evaluation)."""
+    from ep2p_jax import geometry
+
     if not np.all(np.isfinite(pose)):
         return float("inf"), 180.0
-    centre = -pose[:3, :3].T @ pose[:3, 3]
-    true_centre = -truth[:3, :3].T @ truth[:3, 3]
-    cos = (np.trace(pose[:3, :3] @ truth[:3, :3].T) - 1.0) / 2.0
-    return float(np.linalg.norm(centre - true_centre)), float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return tuple(float(e) for e in geometry.pose_errors(pose, truth))
 
 
 def ransac_pose(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px: float, seed: int,
@@ -79,11 +79,12 @@ def guided_pose(x3d: np.ndarray, log_patch: np.ndarray, centres: np.ndarray, sta
     maximises log p(patch | in image) - d^2 / (2 sigma^2), d = the distance of the patch centre from the
     point's projection under the current pose, then EPnP + RANSAC + LM on those centres; sigma shrinks
     over GUIDED_SIGMAS_PX. log_patch f[N, P], centres f[P, 2], start T_cw f[4, 4]."""
+    from ep2p_jax import geometry
+
     pose = np.asarray(start, np.float64)
     for sigma in GUIDED_SIGMAS_PX:
-        camera = x3d @ pose[:3, :3].T + pose[:3, 3]
-        uv = camera[:, :2] / np.maximum(camera[:, 2:], 1e-3) @ np.diag(K[:2, :2].diagonal()).T + K[:2, 2]
-        uv = np.where(camera[:, 2:] > 1e-3, uv, 1e6)
+        uv, depth = (np.asarray(a, np.float64) for a in geometry.project(x3d, pose, K))
+        uv = np.where(depth[:, None] > 1e-3, uv, 1e6)  # behind the camera: no patch is near
         distance2 = ((uv[:, None, :] - centres[None]) ** 2).sum(-1)
         guess = np.argmax(log_patch - distance2 / (2.0 * sigma ** 2), axis=1)
         estimate = ransac_pose(x3d, centres[guess], K, max(sigma / 2.0, 8.0), seed)
@@ -94,10 +95,10 @@ def guided_pose(x3d: np.ndarray, log_patch: np.ndarray, centres: np.ndarray, sta
 
 
 def patch_centres(stride: int, grid_hw: tuple[int, int]) -> np.ndarray:
-    """Pixel centres f[1 + P, 2] of the patch classes (row 0, "not in image", unused)."""
-    rows, cols = np.meshgrid(np.arange(grid_hw[0]), np.arange(grid_hw[1]), indexing="ij")
-    centres = np.stack([cols.reshape(-1), rows.reshape(-1)], -1) * stride + (stride - 1) / 2.0
-    return np.concatenate([np.zeros((1, 2)), centres], 0)
+    """Pixel centres f[1 + P, 2] of the patch classes (row 0, "not in image", unused; models.view.patch_centres)."""
+    from ep2p_jax.models import view
+
+    return np.concatenate([np.zeros((1, 2)), np.asarray(view.patch_centres(grid_hw, stride), np.float64)], 0)
 
 
 def recall(errors: list[tuple[float, float]]) -> dict:
@@ -142,13 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     shares = [float(s) for s in args.correct.split(",") if s.strip()]
     selected = [int(s) for s in args.selected.split(",") if s.strip()]
 
-    crossed = config.model.point.get("view_cross_layers", 0) > 0
-
     @jax.jit
     def classify(params, pixels, point_desc, view_grid, view_uv):
         image = model.apply(params, pixels, method=EP2PLoc.encode_image)
-        logits = model.apply(params, point_desc, image.patch_desc, image.global_desc, view_grid if crossed else None,
-                             view_uv if crossed else None, method=EP2PLoc.classify_patches)
+        logits = model.apply(params, point_desc, image.patch_desc, image.global_desc, view_grid, view_uv,
+                             method=EP2PLoc.classify_patches)
         probs = jax.nn.softmax(logits, -1)
         return (1.0 - probs[:, 0], jax.numpy.argmax(logits[:, 1:], -1) + 1, jax.numpy.max(probs[:, 1:], -1),
                 jax.nn.log_softmax(logits[:, 1:], -1))

@@ -334,21 +334,16 @@ def _decorate_walls(builder, rect, count, rng, walls: int = 2):
     on the north / south walls (where they may cover a door or window: a board in front of it)."""
     x0, y0, x1, y1 = rect
     for index in range(count):
-        if walls == 4 and index % 2 == 1:
-            width, tall = rng.uniform(0.4, 1.4), rng.uniform(0.4, 1.0)
-            centre_x = rng.uniform(x0 + 0.3 + width / 2, max(x0 + 0.31 + width / 2, x1 - 0.3 - width / 2))
-            bottom = rng.uniform(0.9, 1.6)
-            material = builder.random_material([PATCHWORK, TILES, PAINT], scale_range=(0.05, 0.25))
-            wall_y = y0 + WALL_THICKNESS if rng.random() < 0.5 else y1 - WALL_THICKNESS - 0.02
-            builder.box([centre_x - width / 2, wall_y, bottom], [centre_x + width / 2, wall_y + 0.02, bottom + tall],
-                        material)
-            continue
+        north_south = walls == 4 and index % 2 == 1
+        (lo, hi), (near, far) = ((x0, x1), (y0, y1)) if north_south else ((y0, y1), (x0, x1))
         width, tall = rng.uniform(0.4, 1.4), rng.uniform(0.4, 1.0)
-        centre_y = rng.uniform(y0 + 0.3 + width / 2, max(y0 + 0.31 + width / 2, y1 - 0.3 - width / 2))
+        centre = rng.uniform(lo + 0.3 + width / 2, max(lo + 0.31 + width / 2, hi - 0.3 - width / 2))
         bottom = rng.uniform(0.9, 1.6)
         material = builder.random_material([PATCHWORK, TILES, PAINT], scale_range=(0.05, 0.25))
-        wall_x = x0 + WALL_THICKNESS if rng.random() < 0.5 else x1 - WALL_THICKNESS - 0.02
-        builder.box([wall_x, centre_y - width / 2, bottom], [wall_x + 0.02, centre_y + width / 2, bottom + tall], material)
+        wall = near + WALL_THICKNESS if rng.random() < 0.5 else far - WALL_THICKNESS - 0.02
+        along, across = [centre - width / 2, centre + width / 2], [wall, wall + 0.02]
+        (xs, ys) = (along, across) if north_south else (across, along)
+        builder.box([xs[0], ys[0], bottom], [xs[1], ys[1], bottom + tall], material)
 
 
 def _floor_and_ceiling(builder, rect, height, floor_material):

@@ -166,7 +166,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
     need(int(point.view_cross_layers) == 0 or point.view_image, "model.point.view_cross_layers",
          "0 unless model.point.view_image is on (it attends to the rendered view)")
-    content = config.model.descriptor_dim - (4 if point.view_prior else 0)  # models.ep2p.content_dim
+    from ep2p_jax.models import ep2p  # the encoders' output width
+
+    content = ep2p.content_dim(config.model)
     need(int(point.view_cross_heads) >= 1 and content % int(point.view_cross_heads) == 0, "model.point.view_cross_heads",
          f"a divisor of the descriptors' content dimensions ({content})")
 

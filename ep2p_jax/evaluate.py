@@ -140,11 +140,9 @@ def _pair_functions(config: ml_collections.ConfigDict):
     if key not in _PAIR_FUNCTIONS:
         model = EP2PLoc(config.model)
         stages = localize_lib.make_stages(model, localize_lib.huber_delta_at_test(config))
-        crossed = config.model.point.get("view_cross_layers", 0) > 0
-
         def logits(params, points, image, view_grid, view_uv):
-            return model.apply(params, points, image.patch_desc, image.global_desc, view_grid if crossed else None,
-                               view_uv if crossed else None, method=EP2PLoc.classify_patches)
+            return model.apply(params, points, image.patch_desc, image.global_desc, view_grid, view_uv,
+                               method=EP2PLoc.classify_patches)
         _PAIR_FUNCTIONS[key] = (jax.jit(stages.encode), jax.jit(logits))
     return _PAIR_FUNCTIONS[key]
 

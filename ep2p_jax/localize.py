@@ -178,14 +178,11 @@ def make_stages(model: EP2PLoc, huber_delta: float) -> Stages:
     def encode(params, pixels):
         return model.apply(params, pixels, method=EP2PLoc.encode_image)
 
-    crossed = model.config.point.get("view_cross_layers", 0) > 0
-
     def classify(params, point_desc, patch_desc, image_global=None, view_grid=None, view_uv=None):
         # one submap at a time: memory B x (P + 1), not k B x (P + 1)
         def one(args):
             desc, grid, uv = args
-            logits = model.apply(params, desc, patch_desc, image_global, grid if crossed else None,
-                                 uv if crossed else None, method=EP2PLoc.classify_patches)
+            logits = model.apply(params, desc, patch_desc, image_global, grid, uv, method=EP2PLoc.classify_patches)
             best = jnp.argmax(logits[:, 1:], -1).astype(jnp.int32) + 1
             probs = jax.nn.softmax(logits, -1)
             return jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - probs[:, 0], best, jnp.max(probs[:, 1:], -1)

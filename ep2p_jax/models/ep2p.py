@@ -206,7 +206,7 @@ class EP2PLoc(nn.Module):
 
     def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array, image_global: jax.Array | None = None,
                          view_grid: jax.Array | None = None, view_uv: jax.Array | None = None) -> jax.Array:
-        if self.config.point.get("view_cross_layers", 0) > 0:
+        if self.config.point.get("view_cross_layers", 0) > 0:  # otherwise view_grid / view_uv are not read
             point_desc, patch_desc = self.cross_descriptors(point_desc, patch_desc, view_grid, view_uv)
         return self.classifier(point_desc, patch_desc, context=image_global)
 
