@@ -118,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--selected", default="128,256,512", help="points the model part keeps, most likely in the image")
     parser.add_argument("--guided_points", type=int, default=512, help="points of the guided matching")
     parser.add_argument("--threshold_px", type=float, default=12.0, help="RANSAC inlier threshold (px)")
+    parser.add_argument("--search", default="64,256", help="candidate pools of the likelihood search (pose_search)")
+    parser.add_argument("--hypotheses", type=int, default=2000, help="minimal samples of the likelihood search")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
@@ -125,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from ep2p_jax import compile_cache
     from ep2p_jax import localize as localize_lib
+    from ep2p_jax import pose_search
     from ep2p_jax.models.ep2p import EP2PLoc
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -142,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     num_patches = int(np.prod(grid_hw))
     shares = [float(s) for s in args.correct.split(",") if s.strip()]
     selected = [int(s) for s in args.selected.split(",") if s.strip()]
+    search_candidates = [int(s) for s in args.search.split(",") if s.strip()]
 
     @jax.jit
     def classify(params, pixels, point_desc, view_grid, view_uv):
@@ -150,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                              method=EP2PLoc.classify_patches)
         probs = jax.nn.softmax(logits, -1)
         return (1.0 - probs[:, 0], jax.numpy.argmax(logits[:, 1:], -1) + 1, jax.numpy.max(probs[:, 1:], -1),
-                jax.nn.log_softmax(logits[:, 1:], -1))
+                jax.nn.log_softmax(logits[:, 1:], -1), jax.nn.log_softmax(logits, -1))
 
     rng = np.random.default_rng(0)
     errors: dict[str, list] = {}
@@ -166,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                 pose = ransac_pose(pair.points[inside], centres[guess], pair.query_K, args.threshold_px, pairs, refine)
                 name = f"simulated {share:g}" + (", LM" if refine else "")
                 errors.setdefault(name, []).append(pose_error(pose, pair.query_pose))
-        p_in, best, confidence, log_patch = jax.device_get(classify(params, pair.pixels.astype(np.float32), pair.point_desc,
+        p_in, best, confidence, log_patch, log_q = jax.device_get(classify(params, pair.pixels.astype(np.float32), pair.point_desc,
                                                  pair.view_grid, pair.view_uv))
         candidates = np.flatnonzero(pair.valid)
         order = candidates[np.argsort(-p_in[candidates], kind="stable")]
@@ -181,6 +185,15 @@ def main(argv: list[str] | None = None) -> int:
             pose = ransac_pose(pair.points[chosen], centres[best[chosen]], pair.query_K, args.threshold_px, pairs)
             errors.setdefault(f"model, top {count} by match", []).append(pose_error(pose, pair.query_pose))
             right.setdefault(f"model, top {count} by match", []).append(float(np.mean(best[chosen] == pair.label[chosen])))
+        candidates_valid = np.flatnonzero(pair.valid)
+        for count in search_candidates:  # pose_search: the most likely pose under every point's distribution
+            found = pose_search.search_pose(pair.points[candidates_valid], log_q[candidates_valid], pair.query_K,
+                                            image_hw, model.stride, grid_hw, hypotheses=args.hypotheses,
+                                            candidates=count, seed=pairs)
+            errors.setdefault(f"model, likelihood, {count}", []).append(pose_error(found.pose, pair.query_pose))
+            truth_score = pose_search.log_likelihood(pair.query_pose[None], pair.points[candidates_valid],
+                                                     log_q[candidates_valid], pair.query_K, image_hw, model.stride, grid_hw)[0]
+            right.setdefault(f"model, likelihood, {count}", []).append(float(truth_score <= found.log_likelihood))
         errors.setdefault("database view's own pose", []).append(pose_error(pair.view_pose, pair.query_pose))
         chosen = order[:args.guided_points]
         pose = guided_pose(pair.points[chosen], log_patch[chosen], centres[1:], pair.view_pose, pair.query_K, pairs)

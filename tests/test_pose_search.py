@@ -1,0 +1,77 @@
+"""pose_search: classes against OpenCV's projection, the likelihood against a loop, and the search
+recovering a pose from noisy patch distributions (most points' argmax wrong)."""
+
+import cv2
+import numpy as np
+
+from ep2p_jax import geometry, pose_search
+
+IMAGE_HW, STRIDE, GRID_HW = (128, 128), 16, (8, 8)
+K = np.array([[90.0, 0.0, 64.0], [0.0, 90.0, 64.0], [0.0, 0.0, 1.0]])
+
+
+def _scene(seed: int, count: int = 1500):
+    rng = np.random.default_rng(seed)
+    rvec = rng.normal(size=3) * 0.3
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+    pose[:3, 3] = rng.normal(size=3) * 0.5
+    # points spread in front of the camera (some outside its view), in world coordinates
+    cam = np.stack([rng.uniform(-5, 5, count), rng.uniform(-5, 5, count), rng.uniform(2, 8, count)], 1)
+    world = (cam - pose[:3, 3]) @ pose[:3, :3]
+    return world, pose
+
+
+def _class_loop(world, pose):
+    uv, _ = cv2.projectPoints(world, cv2.Rodrigues(pose[:3, :3])[0], pose[:3, 3], K, None)
+    depth = world @ pose[2, :3] + pose[2, 3]
+    classes = []
+    for (u, v), z in zip(uv[:, 0], depth):
+        if z > 1e-3 and 0 <= u < 128 and 0 <= v < 128:
+            classes.append(1 + int(v // STRIDE) * GRID_HW[1] + int(u // STRIDE))
+        else:
+            classes.append(0)
+    return np.array(classes)
+
+
+def _noisy_log_q(classes, share_right, seed):
+    """Each point's distribution: half its mass on one class (the true one with probability
+    share_right, else a random one), the rest spread uniformly."""
+    rng = np.random.default_rng(seed)
+    peak = np.where(rng.random(len(classes)) < share_right, classes, rng.integers(0, 65, len(classes)))
+    q = np.full((len(classes), 65), 0.5 / 64)
+    q[np.arange(len(classes)), peak] = 0.5
+    q[np.arange(len(classes)), classes] += 0.05  # a little mass on the truth even when the peak is wrong
+    return np.log(q / q.sum(1, keepdims=True))
+
+
+def test_point_classes_match_opencv_projection():
+    world, pose = _scene(0)
+    classes = pose_search.point_classes(pose[None], world, K, IMAGE_HW, STRIDE, GRID_HW)[0]
+    np.testing.assert_array_equal(classes, _class_loop(world, pose))
+    assert 0.2 < np.mean(classes > 0) < 0.9  # both kinds present
+
+
+def test_log_likelihood_matches_a_loop_and_prefers_the_truth():
+    world, pose = _scene(1)
+    classes = _class_loop(world, pose)
+    log_q = _noisy_log_q(classes, 0.3, 1)
+    shifted = pose.copy()
+    shifted[0, 3] += 0.5
+    scores = pose_search.log_likelihood(np.stack([pose, shifted]), world, log_q, K, IMAGE_HW, STRIDE, GRID_HW)
+    for score, candidate in zip(scores, (pose, shifted)):
+        expected = sum(np.log(np.exp(log_q[i, c]) + pose_search.OUTLIER_MASS)
+                       for i, c in enumerate(_class_loop(world, candidate)))
+        np.testing.assert_allclose(score, expected, rtol=1e-10)
+    assert scores[0] > scores[1]
+
+
+def test_search_recovers_the_pose_when_most_argmaxes_are_wrong():
+    world, pose = _scene(2)
+    log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 2)  # 25 % of the peaks at the true class
+    found = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=1500, seed=0)
+    position, rotation = geometry.pose_errors(found.pose, pose)
+    assert found.hypotheses > 1000
+    assert position < 0.15 and rotation < 1.0, (position, rotation)  # sub-patch: a patch is ~10 deg wide
+    coarse = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=1500, seed=0, refine=False)
+    assert found.log_likelihood > coarse.log_likelihood  # the refinement only ever keeps more likely poses
