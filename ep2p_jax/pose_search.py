@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 
 OUTLIER_MASS = 1e-3  # eps: a point's likelihood never falls below this (occlusion, clutter)
+SCORING_POINTS = 1024  # every hypothesis is scored on this many points first ...
+SHORTLIST = 32  # ... and the most likely SHORTLIST on all
 GUIDED_SIGMAS_PX = (24.0, 16.0, 12.0, 8.0, 8.0, 8.0)
 
 
@@ -33,11 +35,12 @@ def point_classes(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: t
     """The class i64[H, N] (0 = not in the image, else 1 + row * Pw + col) of each point f[N, 3] under
     each pose f[H, 4, 4] (T_cw); pixels at (u, v) belong to patch (v // stride, u // stride)."""
     poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
-    cam = np.einsum("hij,nj->hni", poses[:, :3, :3], np.asarray(x3d, np.float64)) + poses[:, None, :3, 3]
-    z = cam[..., 2]
+    hypotheses = len(poses)  # one GEMM [3 H, 3] x [3, N] (a batched 3 x 3 matmul is slower)
+    cam = (poses[:, :3, :3].reshape(-1, 3) @ np.asarray(x3d, np.float64).T).reshape(hypotheses, 3, -1) + poses[:, :3, 3:]
+    z = cam[:, 2]
     safe = np.where(z > 1e-3, z, 1.0)
-    u = K[0, 0] * cam[..., 0] / safe + K[0, 2]
-    v = K[1, 1] * cam[..., 1] / safe + K[1, 2]
+    u = K[0, 0] * cam[:, 0] / safe + K[0, 2]
+    v = K[1, 1] * cam[:, 1] / safe + K[1, 2]
     height, width = image_hw
     inside = (z > 1e-3) & (u >= 0) & (v >= 0) & (u < min(width, grid_hw[1] * stride)) & (v < min(height, grid_hw[0] * stride))
     col = np.clip(np.floor(u / stride), 0, grid_hw[1] - 1).astype(np.int64)
@@ -109,9 +112,13 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     if not poses:
         return SearchResult(np.full((4, 4), np.nan), -np.inf, 0)
     poses = np.stack(poses)
-    scores = log_likelihood(poses, x3d, log_q, K, image_hw, stride, grid_hw, outlier_mass)
+    # every hypothesis on a random subset of the points, the most likely SHORTLIST on all of them
+    subset = rng.choice(len(x3d), min(len(x3d), SCORING_POINTS), replace=False)
+    rough = log_likelihood(poses, x3d[subset], log_q[subset], K, image_hw, stride, grid_hw, outlier_mass)
+    shortlist = poses[np.argsort(-rough)[:SHORTLIST]]
+    scores = log_likelihood(shortlist, x3d, log_q, K, image_hw, stride, grid_hw, outlier_mass)
     best = int(np.argmax(scores))
-    pose, score = poses[best], float(scores[best])
+    pose, score = shortlist[best], float(scores[best])
     if refine:
         log_patch = log_q[:, 1:]
         for round_index, sigma in enumerate(GUIDED_SIGMAS_PX):
@@ -138,7 +145,7 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
 
 
 LOCAL_ROUNDS = 10  # random perturbations of the camera, shrinking from 0.2 m / 2 deg by half every 2 rounds
-LOCAL_SAMPLES = 128
+LOCAL_SAMPLES = 64
 
 
 def _local_search(pose, score, x3d, log_q, K, image_hw, stride, grid_hw, outlier_mass, rng):
