@@ -79,7 +79,7 @@ def bench_config(name: str, repeats: int) -> dict:
 
     retrieved, points, valid, point_desc = retrieve(image.global_desc, db)
     k, budget = retrieved.shape[0], db.points.shape[1]
-    classify = jax.jit(stages.classify)
+    classify = jax.jit(lambda *args: stages.classify(*args)[:4])  # the log-probabilities only feed eval.pnp=likelihood
     patch_class, prob, _, _ = classify(params, point_desc.reshape(k, budget, -1), image.patch_desc)
     match = jax.jit(stages.match)
     match_index, x2d, w2d, match_valid = match(params, image.patch_desc, point_desc, patch_class, prob, valid)

@@ -120,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threshold_px", type=float, default=12.0, help="RANSAC inlier threshold (px)")
     parser.add_argument("--search", default="64,256", help="candidate pools of the likelihood search (pose_search)")
     parser.add_argument("--hypotheses", type=int, default=2000, help="minimal samples of the likelihood search")
+    parser.add_argument("--save_outputs", default=None,
+                        help="also write every pair's points, class log-probabilities, K and poses to this .npz")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
@@ -159,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     errors: dict[str, list] = {}
     right: dict[str, list] = {}
-    pairs, per_pair = 0, []
+    pairs, per_pair, saved = 0, [], []
     for pair in baselines._baseline_pairs(config, args.workdir, step):
         pairs += 1
         inside = np.flatnonzero(pair.inside)
@@ -186,6 +188,10 @@ def main(argv: list[str] | None = None) -> int:
             errors.setdefault(f"model, top {count} by match", []).append(pose_error(pose, pair.query_pose))
             right.setdefault(f"model, top {count} by match", []).append(float(np.mean(best[chosen] == pair.label[chosen])))
         candidates_valid = np.flatnonzero(pair.valid)
+        if args.save_outputs:
+            saved.append({"points": pair.points[candidates_valid], "log_q": log_q[candidates_valid].astype(np.float32),
+                          "label": pair.label[candidates_valid], "K": pair.query_K, "query_pose": pair.query_pose,
+                          "view_pose": pair.view_pose})
         for count in search_candidates:  # pose_search: the most likely pose under every point's distribution
             found = pose_search.search_pose(pair.points[candidates_valid], log_q[candidates_valid], pair.query_K,
                                             image_hw, model.stride, grid_hw, hypotheses=args.hypotheses,
@@ -208,6 +214,9 @@ def main(argv: list[str] | None = None) -> int:
         right.setdefault("model, true visibility", []).append(
             float(np.mean(best[inside] == pair.label[inside])) if len(inside) else 0.0)
 
+    if args.save_outputs:
+        np.savez_compressed(args.save_outputs, **{f"{key}_{i}": value for i, pair_arrays in enumerate(saved)
+                                                  for key, value in pair_arrays.items()})
     rows = []
     for name, errs in errors.items():
         row = {"setting": name, **recall(errs),

@@ -25,12 +25,12 @@ from tqdm import tqdm
 from ep2p_jax import compile_cache
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
-from ep2p_jax import metrics, pnp, pose_files
+from ep2p_jax import metrics, pnp, pose_files, pose_search
 from ep2p_jax.data import benchmark
 from ep2p_jax.models import heads
 from ep2p_jax.models.ep2p import EP2PLoc
 
-SOLVERS = ("learned", "epnp_ransac")
+SOLVERS = ("learned", "epnp_ransac", "likelihood")
 MIN_CORRESPONDENCES = 6  # the PnP self-initialisation draws 6-point subsets (pnp.SUBSET_SIZE)
 # Correspondence budget: the most confident "in image" points, up to a quarter of the retrieved
 # points (the paper has 2.73K inliers per query among 4 x 20.4K retrieved points, 3%; a quarter
@@ -73,6 +73,8 @@ class LocalizeOutput(NamedTuple):
     w2d: jax.Array  # f32[C, 2] learned weight
     match_valid: jax.Array  # bool[C]
     best_patch: jax.Array  # i32[k, B] most likely patch (class >= 1) were the point in the image
+    class_log_prob: jax.Array  # f32[k, B, P + 1] log q(class) of every retrieved point for eval.pnp=likelihood,
+    #                            f32[k, B, 0] for the other solvers
 
 
 # ---------------------------------------------------------------------------- stages
@@ -151,6 +153,32 @@ def epnp_ransac(x2d: np.ndarray, x3d: np.ndarray, valid: np.ndarray, K: np.ndarr
     return pose, int(len(inliers))
 
 
+_GATHER = jax.jit(gather_retrieved)
+
+
+def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: database_lib.DatabaseArrays,
+                    K: np.ndarray) -> tuple[np.ndarray, int]:
+    """eval.pnp=likelihood on the host: `pose_search.search_pose` over the retrieved submaps' points
+    (minimal samples within each submap, the likelihood over all of them): (pose_local f64[4, 4] in the
+    anchor frame, inliers = points whose class under that pose is their most likely class, >= 1)."""
+    points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(out.retrieved)))
+    log_prob = np.asarray(out.class_log_prob, np.float64).reshape(len(points), -1)
+    groups = np.repeat(np.arange(len(out.retrieved)), len(points) // len(out.retrieved))
+    keep = np.flatnonzero(valid)
+    model_config = config.model
+    stride = EP2PLoc(model_config).stride
+    image_hw = tuple(model_config.image_hw)
+    grid_hw = (-(-image_hw[0] // stride), -(-image_hw[1] // stride))
+    found = pose_search.search_pose(points[keep], log_prob[keep], K, image_hw, stride, grid_hw,
+                                    hypotheses=int(config.eval.search_hypotheses),
+                                    candidates=int(config.eval.search_candidates), groups=groups[keep])
+    if not np.all(np.isfinite(found.pose)):
+        return found.pose, 0
+    classes = pose_search.point_classes(found.pose[None], points[keep], K, image_hw, stride, grid_hw)[0]
+    agree = (classes > 0) & (classes == np.argmax(log_prob[keep], axis=1))
+    return found.pose, int(agree.sum())
+
+
 # ---------------------------------------------------------------------------- the jitted core
 
 
@@ -162,7 +190,8 @@ class Stages(NamedTuple):
     classify: Callable  # (params, point_desc f32[k, B, D], patch_desc, image global f32[G], view_grid
     #                      f[k, P, C], view_uv f[k, B, 2] (P = B = 0 without model.point.view_cross_layers))
     #                      -> (class i32[k*B], p_in_image f32[k*B], best patch i32[k*B],
-    #                          p(best patch) f32[k*B] = p(in image) p(best patch | in image))
+    #                          p(best patch) f32[k*B] = p(in image) p(best patch | in image),
+    #                          log q(class) f32[k, B, P + 1])
     match: Callable  # (params, patch_desc, point_desc f32[k*B, D], class, p_in_image, valid)
     #                   -> (match_index i32[C], x2d f32[C, 2], w2d f32[C, 2], match_valid bool[C])
     solve: Callable  # (x2d, x3d, w2d, valid, K) -> (pose_local, cost, success)
@@ -185,12 +214,14 @@ def make_stages(model: EP2PLoc, huber_delta: float) -> Stages:
             logits = model.apply(params, desc, patch_desc, image_global, grid, uv, method=EP2PLoc.classify_patches)
             best = jnp.argmax(logits[:, 1:], -1).astype(jnp.int32) + 1
             probs = jax.nn.softmax(logits, -1)
-            return jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - probs[:, 0], best, jnp.max(probs[:, 1:], -1)
+            return (jnp.argmax(logits, -1).astype(jnp.int32), 1.0 - probs[:, 0], best, jnp.max(probs[:, 1:], -1),
+                    jax.nn.log_softmax(logits, -1))
         k = point_desc.shape[0]
         if view_grid is None:
             view_grid, view_uv = jnp.zeros((k, 0, 1)), jnp.zeros((k, 0, 2))
-        patch_class, in_image_prob, best_patch, best_prob = jax.lax.map(one, (point_desc, view_grid, view_uv))
-        return patch_class.reshape(-1), in_image_prob.reshape(-1), best_patch.reshape(-1), best_prob.reshape(-1)
+        patch_class, in_image_prob, best_patch, best_prob, log_prob = jax.lax.map(one, (point_desc, view_grid, view_uv))
+        return (patch_class.reshape(-1), in_image_prob.reshape(-1), best_patch.reshape(-1), best_prob.reshape(-1),
+                log_prob)
 
     def match(params, patch_desc, point_desc, patch_class, in_image_prob, valid):
         candidate = valid & (patch_class > 0)
@@ -230,7 +261,7 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
         retrieved, global_dist = retrieve(image.global_desc, db, top_k)
         points, valid, point_desc = gather_retrieved(db, retrieved)
         k, budget = retrieved.shape[0], db.points.shape[1]
-        patch_class, in_image_prob, best_patch, best_prob = stages.classify(
+        patch_class, in_image_prob, best_patch, best_prob, log_prob = stages.classify(
             params, point_desc.reshape(k, budget, -1), image.patch_desc, image.global_desc, db.view_grid[retrieved],
             db.view_uv[retrieved])
         if match_by == "match":  # eval.match_by: every point at its best patch, the most probable matches first
@@ -243,15 +274,17 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
         K = query.K.astype(jnp.float32)
         if solver == "learned":
             pose_local, cost, success = stages.solve(x2d, x3d, w2d, match_valid, K)
-        else:  # solved on the host by `epnp_ransac`
+        else:  # solved on the host by `epnp_ransac` or `pose_search`
             pose_local, cost, success = jnp.full((4, 4), jnp.nan), jnp.nan, jnp.zeros((), bool)
+        if solver != "likelihood":  # XLA drops what no output reads
+            log_prob = log_prob[..., :0]
         inliers = reprojection_inliers(pose_local, x2d, x3d, match_valid, K)
         return LocalizeOutput(
             pose=to_world(pose_local, db, retrieved[0]), pose_local=pose_local, retrieved=retrieved,
             inliers=inliers, cost=cost, success=success & (inliers >= MIN_SUCCESS_INLIERS),
             num_correspondences=jnp.sum(match_valid).astype(jnp.int32), global_dist=global_dist,
             patch_class=patch_class.reshape(k, budget), match_index=match_index, x2d=x2d, x3d=x3d, w2d=w2d,
-            match_valid=match_valid, best_patch=best_patch.reshape(k, budget))
+            match_valid=match_valid, best_patch=best_patch.reshape(k, budget), class_log_prob=log_prob)
 
     return jax.jit(core)
 
@@ -313,8 +346,11 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
         if solver == "learned":
             return out
         out = jax.device_get(out)
-        pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
-                                          float(config.eval.ransac_threshold_px))
+        if solver == "likelihood":
+            pose_local, inliers = likelihood_pose(config, out, db, np.asarray(query.K))
+        else:
+            pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
+                                              float(config.eval.ransac_threshold_px))
         anchor = int(out.retrieved[0])
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
         return out._replace(pose=world_pose_f64(pose_local, centroid).astype(np.float32),

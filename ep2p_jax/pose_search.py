@@ -2,9 +2,16 @@
 
 The point-to-patch classifier gives every map point a distribution q_i over the P + 1 classes
 (0 = not in the image, j >= 1 = patch j). A camera pose T puts each point in one class c_i(T) (the
-patch its projection falls in, or 0), so the pose's log-likelihood is sum_i log(q_i(c_i(T)) + eps):
-it reads every point's whole distribution (the right patch is often second or fifth), not only its
-argmax. `search_pose` draws minimal-sample hypotheses (AP3P on four points at their most probable
+patch its projection falls in, or 0), and a pose is scored by sum_i s_i(c_i(T)), which reads every
+point's whole distribution (the right patch is often second or fifth), not only its argmax:
+
+  "likelihood"  s_i(c) = log(q_i(c) + eps), the log-likelihood of the pose;
+  "gain"        s_i(0) = 0, s_i(j) = p_i(in image) max(log(P q_i(j | in image)), log(P eps)): what the
+                points seen by the pose gain over chance. A classifier whose visibility is weak
+                makes "every point out of view" the most likely pose under "likelihood"; "gain"
+                only counts the points a pose puts in the image.
+
+`search_pose` draws minimal-sample hypotheses (AP3P on four points at their most probable
 patch centres, points drawn by match confidence), keeps the most likely, then refines it by rounds of
 matching guided by the current pose (each point's patch chosen by q and by the distance of the patch
 centre from its projection, with a shrinking radius) and a re-solve, keeping a round's pose only when
@@ -48,12 +55,34 @@ def point_classes(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: t
     return np.where(inside, 1 + row * grid_hw[1] + col, 0)
 
 
+SCORES = ("likelihood", "gain")
+
+
+def score_table(log_q: np.ndarray, score: str = "likelihood", outlier_mass: float = OUTLIER_MASS) -> np.ndarray:
+    """s_i(c) f64[N, 1 + P] of the module docstring from log_q f[N, 1 + P] (log-probabilities)."""
+    log_q = np.asarray(log_q, np.float64)
+    if score == "likelihood":
+        return np.logaddexp(log_q, np.log(outlier_mass))
+    if score != "gain":
+        raise ValueError(f"score must be one of {SCORES}, got {score!r}")
+    patches = log_q.shape[1] - 1
+    in_image = -np.expm1(log_q[:, :1])  # 1 - q(0)
+    conditional = log_q[:, 1:] - np.log(np.maximum(in_image, 1e-12))
+    gain = in_image * np.maximum(np.log(patches) + conditional, np.log(patches * outlier_mass))
+    return np.concatenate([np.zeros_like(in_image), gain], axis=1)
+
+
+def pose_scores(poses: np.ndarray, x3d: np.ndarray, table: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
+                stride: int, grid_hw: tuple[int, int]) -> np.ndarray:
+    """sum_i table[i, c_i(T)] for each pose f[H, 4, 4]: f64[H] (table from `score_table`)."""
+    classes = point_classes(poses, x3d, K, image_hw, stride, grid_hw)
+    return np.take_along_axis(table[None], classes[..., None], axis=2)[..., 0].sum(axis=1)
+
+
 def log_likelihood(poses: np.ndarray, x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
                    stride: int, grid_hw: tuple[int, int], outlier_mass: float = OUTLIER_MASS) -> np.ndarray:
     """sum_i log(q_i(c_i(T)) + eps) for each pose f[H, 4, 4]: f64[H]. log_q f[N, 1 + P] (log-probabilities)."""
-    classes = point_classes(poses, x3d, K, image_hw, stride, grid_hw)
-    picked = np.take_along_axis(np.asarray(log_q, np.float64)[None], classes[..., None], axis=2)[..., 0]
-    return np.logaddexp(picked, np.log(outlier_mass)).sum(axis=1)
+    return pose_scores(poses, x3d, score_table(log_q, "likelihood", outlier_mass), K, image_hw, stride, grid_hw)
 
 
 def _solve(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, flags: int) -> np.ndarray | None:
@@ -87,38 +116,52 @@ def _robust_solve(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px:
 
 def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tuple[int, int], stride: int,
                 grid_hw: tuple[int, int], *, hypotheses: int = 2000, candidates: int = 256, seed: int = 0,
-                refine: bool = True, outlier_mass: float = OUTLIER_MASS) -> SearchResult:
+                refine: bool = True, outlier_mass: float = OUTLIER_MASS,
+                groups: np.ndarray | None = None, score: str = "likelihood", prior_pose: np.ndarray | None = None,
+                prior_radius: tuple[float, float] = (3.0, 45.0)) -> SearchResult:
     """The most likely pose T_cw of a camera K f[3, 3] given the points f[N, 3] and their class
     log-probabilities log_q f[N, 1 + P] (see the module docstring). `candidates`: the points with the
-    most probable best patch, from which minimal samples are drawn (weighted by that probability)."""
+    most probable best patch, from which minimal samples are drawn (weighted by that probability).
+    groups i[N] (e.g. the retrieved submap of each point): every minimal sample is drawn within one
+    group, each group its share of the hypotheses and its own `candidates`; the likelihood reads all
+    points. `score`: "likelihood" | "gain" (the module docstring); SearchResult.log_likelihood is that score.
+    prior_pose T_cw f[4, 4] (e.g. the retrieved submap's own camera): only poses within prior_radius
+    (metres, degrees) of it are considered."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
+    table = score_table(log_q, score, outlier_mass)
     K = np.asarray(K, np.float64)
     rows, cols = np.meshgrid(np.arange(grid_hw[0]), np.arange(grid_hw[1]), indexing="ij")
     centres = np.stack([cols.reshape(-1), rows.reshape(-1)], -1) * stride + (stride - 1) / 2.0  # f[P, 2]
     best_patch = np.argmax(log_q[:, 1:], axis=1)
     confidence = np.exp(np.max(log_q[:, 1:], axis=1))
-    pool = np.argsort(-confidence, kind="stable")[:candidates]
     rng = np.random.default_rng(seed)
-    if len(pool) < 4:
-        return SearchResult(np.full((4, 4), np.nan), -np.inf, 0)
-    weight = confidence[pool] / confidence[pool].sum()
+    groups = np.zeros(len(x3d), np.int64) if groups is None else np.asarray(groups)
+    pools = []
+    for group in np.unique(groups):
+        members = np.flatnonzero(groups == group)
+        pool = members[np.argsort(-confidence[members], kind="stable")[:candidates]]
+        if len(pool) >= 4:
+            pools.append((pool, confidence[pool] / confidence[pool].sum()))
     poses = []
-    for _ in range(hypotheses):
+    for index in range(hypotheses if pools else 0):
+        pool, weight = pools[index % len(pools)]
         chosen = pool[rng.choice(len(pool), 4, replace=False, p=weight)]
         pose = _solve(x3d[chosen], centres[best_patch[chosen]], K, cv2.SOLVEPNP_AP3P)
         if pose is not None:
             poses.append(pose)
+    if poses and prior_pose is not None:
+        poses = [pose for pose in poses if _near(pose, prior_pose, prior_radius)]
     if not poses:
         return SearchResult(np.full((4, 4), np.nan), -np.inf, 0)
     poses = np.stack(poses)
     # every hypothesis on a random subset of the points, the most likely SHORTLIST on all of them
     subset = rng.choice(len(x3d), min(len(x3d), SCORING_POINTS), replace=False)
-    rough = log_likelihood(poses, x3d[subset], log_q[subset], K, image_hw, stride, grid_hw, outlier_mass)
+    rough = pose_scores(poses, x3d[subset], table[subset], K, image_hw, stride, grid_hw)
     shortlist = poses[np.argsort(-rough)[:SHORTLIST]]
-    scores = log_likelihood(shortlist, x3d, log_q, K, image_hw, stride, grid_hw, outlier_mass)
+    scores = pose_scores(shortlist, x3d, table, K, image_hw, stride, grid_hw)
     best = int(np.argmax(scores))
-    pose, score = shortlist[best], float(scores[best])
+    pose, best_score = shortlist[best], float(scores[best])
     if refine:
         log_patch = log_q[:, 1:]
         for round_index, sigma in enumerate(GUIDED_SIGMAS_PX):
@@ -134,21 +177,28 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
                             - np.max(log_patch[keep] - distance2 / (2.0 * sigma ** 2), axis=1, keepdims=True))
             target = (weight @ centres) / weight.sum(1, keepdims=True)
             candidate = _robust_solve(x3d[keep], target, K, max(sigma / 2.0, 6.0), seed + round_index)
-            if candidate is None:
+            if candidate is None or (prior_pose is not None and not _near(candidate, prior_pose, prior_radius)):
                 continue
-            candidate_score = float(log_likelihood(candidate[None], x3d, log_q, K, image_hw, stride, grid_hw,
-                                                   outlier_mass)[0])
-            if candidate_score > score:
-                pose, score = candidate, candidate_score
-        pose, score = _local_search(pose, score, x3d, log_q, K, image_hw, stride, grid_hw, outlier_mass, rng)
-    return SearchResult(pose, score, len(poses))
+            candidate_score = float(pose_scores(candidate[None], x3d, table, K, image_hw, stride, grid_hw)[0])
+            if candidate_score > best_score:
+                pose, best_score = candidate, candidate_score
+        pose, best_score = _local_search(pose, best_score, x3d, table, K, image_hw, stride, grid_hw, rng)
+    return SearchResult(pose, best_score, len(poses))
+
+
+def _near(pose: np.ndarray, prior: np.ndarray, radius: tuple[float, float]) -> bool:
+    """Camera centres within radius[0] m and orientations within radius[1] deg."""
+    centre, prior_centre = -pose[:3, :3].T @ pose[:3, 3], -prior[:3, :3].T @ prior[:3, 3]
+    cosine = (np.trace(pose[:3, :3] @ prior[:3, :3].T) - 1.0) / 2.0
+    return bool(np.linalg.norm(centre - prior_centre) <= radius[0]
+                and np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))) <= radius[1])
 
 
 LOCAL_ROUNDS = 10  # random perturbations of the camera, shrinking from 0.2 m / 2 deg by half every 2 rounds
 LOCAL_SAMPLES = 64
 
 
-def _local_search(pose, score, x3d, log_q, K, image_hw, stride, grid_hw, outlier_mass, rng):
+def _local_search(pose, score, x3d, table, K, image_hw, stride, grid_hw, rng):
     """Hill climbing on the (piecewise constant) likelihood: each round tries LOCAL_SAMPLES small
     motions of the camera and keeps the best when it is more likely."""
     for round_index in range(LOCAL_ROUNDS):
@@ -159,7 +209,7 @@ def _local_search(pose, score, x3d, log_q, K, image_hw, stride, grid_hw, outlier
         moves[:, :3, :3] = [cv2.Rodrigues(r)[0] for r in rotvecs]
         moves[:, :3, 3] = shifts
         candidates = moves @ pose
-        scores = log_likelihood(candidates, x3d, log_q, K, image_hw, stride, grid_hw, outlier_mass)
+        scores = pose_scores(candidates, x3d, table, K, image_hw, stride, grid_hw)
         best = int(np.argmax(scores))
         if scores[best] > score:
             pose, score = candidates[best], float(scores[best])

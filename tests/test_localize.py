@@ -129,6 +129,40 @@ def test_localize_compiles_once_and_returns_consistent_outputs(setup, localize_f
     assert again.num_traces() == before
 
 
+def test_likelihood_solver_finds_the_pose_that_injected_class_probabilities_point_to(setup):
+    """eval.pnp=likelihood on the host: the retrieved points' class log-probabilities replaced by ones
+    peaked at each point's true class under a database view's pose (a third of the peaks moved to
+    random classes) give back that pose; the real model's output runs through the same path."""
+    from ep2p_jax import pose_search
+
+    config, params, db, arrays = setup
+    likely = localize.make_localize(config, params, "likelihood")
+    entry, query = next(_queries(config, 1))
+    out = likely(query, arrays)
+    k, budget = out.retrieved.shape[0], config.model.point_budget
+    assert out.class_log_prob.shape[:2] == (k, budget)
+    np.testing.assert_allclose(np.exp(out.class_log_prob).sum(-1), 1.0, rtol=1e-4)
+    assert (np.all(np.isfinite(out.pose)) and out.inliers >= 0) or (np.all(np.isnan(out.pose)) and out.inliers == 0)
+    anchor = int(out.retrieved[0])
+    pose_local = _local(db.pose_cw[anchor], db.centroid[anchor])
+    points, valid, _ = localize.gather_retrieved(arrays, jnp.asarray(out.retrieved))
+    from ep2p_jax.models.ep2p import EP2PLoc
+
+    model = EP2PLoc(config.model)
+    image_hw, stride, grid_hw = tuple(config.model.image_hw), model.stride, model.patch_grid(config.model.image_hw)
+    classes = pose_search.point_classes(pose_local[None], np.asarray(points), db.K[anchor], image_hw, stride, grid_hw)[0]
+    rng = np.random.default_rng(0)
+    classes_total = out.class_log_prob.shape[-1]
+    peak = np.where(rng.random(len(classes)) < 2 / 3, classes, rng.integers(0, classes_total, len(classes)))
+    q = np.full((len(classes), classes_total), 0.4 / (classes_total - 1))
+    q[np.arange(len(classes)), peak] = 0.6
+    injected = out._replace(class_log_prob=np.log(q).reshape(k, budget, -1))
+    found, inliers = localize.likelihood_pose(config, injected, arrays, db.K[anchor])
+    position, rotation = geometry.pose_errors(found, pose_local)
+    assert float(position) < 0.1 and float(rotation) < 2.0, (position, rotation)
+    assert inliers >= 0.5 * np.sum((classes > 0) & np.asarray(valid))
+
+
 def test_match_by_confidence_takes_the_most_probable_matches(setup, localize_fn):
     """eval.match_by = "match": every valid point competes at its best patch, ranked by p(in image)
     p(best patch | in image), recomputed here from the model's logits; the in_image reading only

@@ -75,3 +75,21 @@ def test_search_recovers_the_pose_when_most_argmaxes_are_wrong():
     assert position < 0.15 and rotation < 1.0, (position, rotation)  # sub-patch: a patch is ~10 deg wide
     coarse = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=1500, seed=0, refine=False)
     assert found.log_likelihood > coarse.log_likelihood  # the refinement only ever keeps more likely poses
+
+
+def test_gain_scores_only_the_points_a_pose_sees_against_chance():
+    world, pose = _scene(3, 400)
+    classes = _class_loop(world, pose)
+    log_q = _noisy_log_q(classes, 0.5, 3)
+    table = pose_search.score_table(log_q, "gain")
+    q = np.exp(log_q)
+    for i in range(0, 400, 37):
+        assert table[i, 0] == 0.0
+        for c in (1, 17, 64):
+            in_image = 1.0 - q[i, 0]
+            expected = in_image * max(np.log(64 * q[i, c] / in_image), np.log(64 * pose_search.OUTLIER_MASS))
+            np.testing.assert_allclose(table[i, c], expected, rtol=1e-10, atol=1e-12)
+    away = pose.copy()
+    away[:3, :3] = cv2.Rodrigues(np.array([0.0, np.pi, 0.0]))[0] @ pose[:3, :3]  # looking the other way: sees nothing
+    scores = pose_search.pose_scores(np.stack([pose, away]), world, table, K, IMAGE_HW, STRIDE, GRID_HW)
+    assert scores[1] == 0.0 and scores[0] > 0.0
