@@ -167,6 +167,18 @@ def camera_centre(pose_cw: jax.Array) -> jax.Array:
     return -(jnp.swapaxes(rot, -1, -2) @ pose_cw[..., :3, 3:4])[..., 0]
 
 
+def blend_poses(pose_a: jax.Array, pose_b: jax.Array, t: jax.Array) -> jax.Array:
+    """The camera a fraction t f[] of the way from T_cw pose_a f[4, 4] to pose_b: its centre on the
+    segment between theirs, its orientation on the geodesic between theirs (camera->world rotation
+    R_a^T exp(t log(R_a R_b^T)))."""
+    rot_a, rot_b = pose_a[:3, :3], pose_b[:3, :3]
+    # camera->world rotations interpolate on the geodesic; world->camera is their transpose
+    rot_wc = rot_a.T @ so3_exp(t * so3_log(rot_a @ rot_b.T))
+    centre = (1.0 - t) * camera_centre(pose_a) + t * camera_centre(pose_b)
+    rot = rot_wc.T
+    return make_pose(rot, -rot @ centre)
+
+
 def pose_in_frame(pose_cw: jax.Array, origin: jax.Array) -> jax.Array:
     """T_cw f[4, 4] of a camera in the frame x' = x - origin (origin f[3] in the pose's frame)."""
     pose_cw = jnp.asarray(pose_cw)

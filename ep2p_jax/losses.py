@@ -8,6 +8,7 @@ mean over the global batch.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -299,6 +300,17 @@ def kl_normaliser(ema: jax.Array, step: jax.Array, batch_cost: jax.Array, moment
     return new, jnp.maximum(divisor, 1.0)
 
 
+RENDER_BLEND_STREAM = 0x5EED  # fold_in tag: the blend's draw never reuses an item's other random numbers
+
+
+def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, *, most: float) -> jax.Array:
+    """The camera the point encoder renders and projects from (loss.render_pose_blend): the submap's
+    own camera moved a fraction t ~ U(0, most) of the way to the query's true one (geometry.blend_poses).
+    At test time the same encoder is given the current pose estimate (pose refinement)."""
+    t = most * jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), view_pose.dtype)
+    return geometry.blend_poses(view_pose, pose_gt, t)
+
+
 def total_loss(params, model, images, K, area, positives, item_rngs, config, axis_name=None, kl_state=None):
     """L over a (per-device) batch: (loss f[], metrics dict of f[]).
 
@@ -317,8 +329,12 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
         return (model.apply(params, image, method=EP2PLoc.encode_image),
                 model.apply(params, points, valid, colours, view_pose, view_K, method=EP2PLoc.encode_points))
 
+    view_pose = positives.view_pose
+    if config.loss.render_pose_blend > 0:  # render-and-compare training: the view camera nearer the query
+        view_pose = jax.vmap(functools.partial(blended_view_pose, most=float(config.loss.render_pose_blend)))(
+            positives.view_pose, positives.pose_gt, item_rngs)
     image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours,
-                                                positives.view_pose, positives.view_K))
+                                                view_pose, positives.view_K))
 
     all_global, all_area = point_enc.global_desc, area
     if axis_name is not None:

@@ -152,3 +152,24 @@ def test_pose_errors_hand_made_cases():
         # A failed (NaN) prediction counts as (inf, 180).
         position, rotation = geometry.pose_errors(jnp.full((4, 4), jnp.nan), jnp.asarray(pose_gt))
         assert np.isinf(position) and rotation == 180.0
+
+
+def test_blend_poses_follows_scipy_slerp_and_the_centres_segment():
+    from scipy.spatial.transform import Slerp
+
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        for _ in range(4):
+            poses = []
+            for _ in range(2):
+                pose = np.eye(4)
+                pose[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+                pose[:3, 3] = rng.normal(size=3)
+                poses.append(pose)
+            a, b = poses
+            for t in (0.0, 0.3, 1.0):
+                blended = np.asarray(geometry.blend_poses(jnp.asarray(a), jnp.asarray(b), jnp.float64(t)))
+                camera_to_world = Slerp([0, 1], Rotation.from_matrix([a[:3, :3].T, b[:3, :3].T]))([t]).as_matrix()[0]
+                np.testing.assert_allclose(blended[:3, :3], camera_to_world.T, atol=1e-10)
+                centre = lambda p: -p[:3, :3].T @ p[:3, 3]  # noqa: E731
+                np.testing.assert_allclose(centre(blended), (1 - t) * centre(a) + t * centre(b), atol=1e-10)
