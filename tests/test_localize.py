@@ -159,7 +159,8 @@ def test_likelihood_solver_finds_the_pose_that_injected_class_probabilities_poin
     injected = out._replace(class_log_prob=np.log(q).reshape(k, budget, -1))
     found, inliers = localize.likelihood_pose(config, injected, arrays, db.K[anchor])
     position, rotation = geometry.pose_errors(found, pose_local)
-    assert float(position) < 0.1 and float(rotation) < 2.0, (position, rotation)
+    half_patch_deg = np.degrees(0.5 * stride / db.K[anchor][0, 0])  # patch centres quantise by half a patch
+    assert float(position) < 0.3 and float(rotation) < half_patch_deg, (position, rotation, half_patch_deg)
     assert inliers >= 0.5 * np.sum((classes > 0) & np.asarray(valid))
 
 

@@ -1,0 +1,152 @@
+"""Render-and-compare pose refinement on the learning probe's held-out pairs.
+
+Usage:
+    python benchmarks/render_refine.py CONFIG --workdir DIR [--step S] [--rounds 3] [--blend 0,0.5,1]
+        [--hypotheses 2000] [--out JSON]
+
+Each held-out pair of benchmarks/learning.py is one test query against the database submap that
+covers most of its view (registration: retrieval left out). The model's point encoder sees the
+submap from a camera (`model.point.view_*`: the rendered view, the view prior, the view features);
+the database uses the submap's own camera. Here:
+
+  oracle      the camera moved a fraction --blend of the way to the query's true pose: top-1 of the
+              in-image points at their true patch (how much a better camera helps the classifier);
+  rounds      start from the submap's own camera; each round encodes the submap from the current
+              estimate, classifies, and takes `pose_search.search_pose` (score "gain", poses within
+              (2 m, 30 deg) of the current one) as the next estimate: recall at (0.1 m, 1 deg),
+              (0.25 m, 2 deg), (1 m, 5 deg) and the median errors after every round.
+
+Prints a table, writes JSON (default benchmarks/results/render_refine_<workdir name>.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+REPO = os.path.dirname(os.path.abspath(os.path.dirname(__file__)))
+PRIOR_RADIUS = (2.0, 30.0)  # a round's pose stays within this of the previous estimate (m, deg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("config", help="unused when --workdir has a config.json (kept for symmetry with learning.py)")
+    parser.add_argument("--workdir", required=True)
+    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--blend", default="0,0.5,1", help="oracle cameras: fractions of the way to the true pose")
+    parser.add_argument("--hypotheses", type=int, default=2000)
+    parser.add_argument("--candidates", type=int, default=256)
+    parser.add_argument("--select", choices=("found", "consistent"), default="found",
+                        help="found: every round takes the search's pose; consistent: the round keeps whichever of the "
+                             "current and the found pose scores higher under the classifier run from that pose")
+    parser.add_argument("--shrink", type=float, default=1.0, help="the prior radius is multiplied by this every round")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from ep2p_jax import compile_cache, geometry, metrics, pose_search
+    from ep2p_jax import localize as localize_lib
+    from ep2p_jax.models.ep2p import EP2PLoc
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import learning_baselines as baselines
+    from _results import write_results
+
+    compile_cache.enable_persistent_cache()
+    start = time.perf_counter()
+    config = localize_lib.workdir_config(args.workdir)
+    params, step = localize_lib.restore_params(args.workdir, config, args.step)
+    model = EP2PLoc(config.model)
+    image_hw = tuple(config.model.image_hw)
+    grid_hw = model.patch_grid(image_hw)
+    blends = [float(b) for b in args.blend.split(",") if b.strip()]
+
+    @jax.jit
+    def classify(params, pixels, points, valid, colours, view_pose, view_K):
+        image = model.apply(params, pixels, method=EP2PLoc.encode_image)
+        encoding = model.apply(params, points, valid, colours, view_pose, view_K, method=EP2PLoc.encode_points)
+        logits = model.apply(params, encoding.point_desc, image.patch_desc, image.global_desc, encoding.view_grid,
+                             encoding.view_uv, method=EP2PLoc.classify_patches)
+        return jnp.argmax(logits[:, 1:], -1) + 1, jax.nn.log_softmax(logits, -1)
+
+    blend = jax.jit(geometry.blend_poses)
+
+    def error(pose, truth):
+        if not np.all(np.isfinite(pose)):
+            return float("inf"), 180.0
+        return tuple(float(e) for e in geometry.pose_errors(pose, truth))
+
+    def self_score(pose, pair, valid, log_q):
+        """The gain of `pose` under the classifier run from `pose` (render and compare)."""
+        table = pose_search.score_table(log_q[valid], "gain")
+        return float(pose_search.pose_scores(pose[None], pair.points[valid], table, pair.query_K, image_hw,
+                                             model.stride, grid_hw)[0])
+
+    hits = {b: [0, 0] for b in blends}
+    round_errors = [[] for _ in range(args.rounds + 1)]
+    pairs = 0
+    for pair in baselines._baseline_pairs(config, args.workdir, step):
+        pairs += 1
+        colours = np.zeros((len(pair.points), 3), np.float32) if pair.colours is None else pair.colours
+        inputs = (params, pair.pixels.astype(np.float32), pair.points.astype(np.float32), pair.valid,
+                  colours.astype(np.float32))
+        view_K = pair.view_K.astype(np.float32)
+        for fraction in blends:
+            camera = np.asarray(blend(pair.view_pose.astype(np.float32), pair.query_pose.astype(np.float32),
+                                      np.float32(fraction)))
+            best, _ = jax.device_get(classify(*inputs, camera, view_K))
+            hits[fraction][0] += int(np.sum(best[pair.inside] == pair.label[pair.inside]))
+            hits[fraction][1] += int(pair.inside.sum())
+        estimate = np.asarray(pair.view_pose, np.float64)
+        round_errors[0].append(error(estimate, pair.query_pose))
+        valid = np.flatnonzero(pair.valid)
+        current_score = None
+        for round_index in range(args.rounds):
+            _, log_q = jax.device_get(classify(*inputs, estimate.astype(np.float32), view_K))
+            if current_score is None:
+                current_score = self_score(estimate, pair, valid, log_q)
+            radius = tuple(r * args.shrink ** round_index for r in PRIOR_RADIUS)
+            found = pose_search.search_pose(pair.points[valid], log_q[valid], pair.query_K, image_hw, model.stride,
+                                            grid_hw, hypotheses=args.hypotheses, candidates=args.candidates,
+                                            seed=pairs * 10 + round_index, score="gain", prior_pose=estimate,
+                                            prior_radius=radius)
+            if np.all(np.isfinite(found.pose)):
+                if args.select == "found":
+                    estimate = found.pose
+                else:  # render from the found pose and compare: keep it only when it is more self-consistent
+                    _, found_log_q = jax.device_get(classify(*inputs, found.pose.astype(np.float32), view_K))
+                    found_score = self_score(found.pose, pair, valid, found_log_q)
+                    if found_score > current_score:
+                        estimate, current_score = found.pose, found_score
+            round_errors[round_index + 1].append(error(estimate, pair.query_pose))
+
+    oracle = {f"{b:g}": 100.0 * h[0] / max(h[1], 1) for b, h in hits.items()}
+    rows = []
+    for index, errors in enumerate(round_errors):
+        position, rotation = (np.array(e, float) for e in zip(*errors))
+        rows.append({"round": index, **metrics.localization_recall(position, rotation),
+                     "median_position_m": float(np.median(position)), "median_rotation_deg": float(np.median(rotation))})
+    print(f"render-and-compare on {pairs} held-out pairs of {args.workdir} (step {step})")
+    print("oracle camera (fraction of the way to the true pose) -> top-1 in image: "
+          + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle.items()))
+    print(f"{'round':>5s} | {'0.1m 1deg':>9s} | {'0.25m 2deg':>10s} | {'1m 5deg':>8s} | {'median m':>8s} | {'median deg':>10s}")
+    for row in rows:
+        print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
+              f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
+    result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "oracle_top1_in_image": oracle,
+              "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
+              "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink, "seconds": time.perf_counter() - start}
+    name = os.path.basename(os.path.normpath(args.workdir))
+    write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"render_refine_{name}.json"), result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
