@@ -164,6 +164,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(config.eval.match_by in ("in_image", "match"), "eval.match_by", "'in_image' or 'match'")
     need(int(config.eval.search_hypotheses) >= 1, "eval.search_hypotheses", "an integer >= 1")
     need(int(config.eval.search_candidates) >= 4, "eval.search_candidates", "an integer >= 4 (a minimal sample)")
+    need(config.eval.search_score in ("gain", "likelihood"), "eval.search_score", "'gain' or 'likelihood'")
+    need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
     need(config.eval.ransac_threshold_px > 0, "eval.ransac_threshold_px", "> 0 pixels")
     point = config.model.point
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
@@ -291,6 +293,8 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.pnp = "learned"  # 'learned' | 'epnp_ransac' (paper table 3) | 'likelihood' (ep2p_jax/pose_search.py)
     config.eval.search_hypotheses = 2000  # eval.pnp=likelihood: minimal samples (over the retrieved submaps)
     config.eval.search_candidates = 256  # eval.pnp=likelihood: points per submap samples are drawn from
+    config.eval.search_score = "gain"  # eval.pnp=likelihood: 'gain' | 'likelihood' (pose_search.SCORES)
+    config.eval.refine_rounds = 0  # eval.pnp=likelihood: render-and-compare rounds (localize.likelihood_pose)
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

@@ -28,7 +28,7 @@ from ep2p_jax.data import batching, benchmark
 from ep2p_jax.models import ep2p
 from ep2p_jax.models.ep2p import EP2PLoc
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the kept points' colours (eval.refine_rounds re-encodes submaps)
 IPR_KERNEL_SIZE = 9  # paper section 3.2 (s = 9), as the training positives
 # Fields that decide whether a stored database belongs to the model and data asked for.
 IDENTITY_FIELDS = ("format_version", "model", "params_fingerprint", "ipr", "kernel_size", "point_budget",
@@ -57,6 +57,9 @@ class Database:
     # there (ep2p.PointEncoding.view_grid / view_uv); other models store f16[S, 0, 1] / f32[S, 0, 2]
     view_grid: np.ndarray  # f16[S, P, C]
     view_uv: np.ndarray  # f32[S, B, 2]
+    # the kept points' colours in [-1, 1] (f16[S, B, 3]) when the model reads colours, else f16[S, 0, 3]:
+    # what eval.refine_rounds needs to encode a submap again from another camera
+    colours: np.ndarray
     areas: tuple[str, ...]  # per submap
     image_paths: tuple[str, ...]  # per submap (absolute)
     pointcloud_paths: tuple[str, ...]
@@ -78,6 +81,7 @@ class DatabaseArrays(NamedTuple):
     centroid_lo: jax.Array  # f32[S, 3]  centroid = hi + lo
     view_grid: jax.Array  # f16[S, P, C] (P = 0 unless model.point.view_cross_layers > 0)
     view_uv: jax.Array  # f32[S, B, 2] (B = 0 likewise)
+    colours: jax.Array  # f16[S, B, 3] (B = 0 when the model reads no colours)
 
 
 def device_arrays(db: Database) -> DatabaseArrays:
@@ -85,7 +89,7 @@ def device_arrays(db: Database) -> DatabaseArrays:
     hi = db.centroid.astype(np.float32)
     lo = (db.centroid - hi.astype(np.float64)).astype(np.float32)
     return DatabaseArrays(*(jnp.asarray(a) for a in (db.points, db.valid, db.point_desc, db.global_desc, hi, lo,
-                                                     db.view_grid, db.view_uv)))
+                                                     db.view_grid, db.view_uv, db.colours)))
 
 
 # ---------------------------------------------------------------------------- identity
@@ -155,7 +159,8 @@ _ENCODERS: dict = {}
 def encoder(model_config: ml_collections.ConfigDict, budget: int, use_ipr: bool):
     """Jitted encode(params, points f32[M,3], valid bool[M], pose f32[4,4], K f32[3,3]) ->
     (centred f32[B,3], valid bool[B], point_desc f16[B,D], global_desc f32[G], mean f32[3],
-    num_kept i32[], view_grid f16[P,C], view_uv f32[B,2] (P = B = 0 without model.point.view_cross_layers))
+    num_kept i32[], view_grid f16[P,C], view_uv f32[B,2] (P = B = 0 without model.point.view_cross_layers),
+    kept colours f16[B, 3] (B = 0 when the model reads no colours))
     for one model config and budget B; cached so each process compiles it once
     per submap size."""
     key = (config_lib.to_json(model_config), int(budget), bool(use_ipr))
@@ -166,6 +171,7 @@ def encoder(model_config: ml_collections.ConfigDict, budget: int, use_ipr: bool)
 
 def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
     image_hw = tuple(model.config.image_hw)
+    reads_colours = reads_point_colours(model.config)
 
     def encode(params, points, valid, pose, K, colours):
         if use_ipr:
@@ -180,16 +186,22 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
         encoding = model.apply(params, centred, kept, colours, view_pose, K, method=EP2PLoc.encode_points)
         view_grid = jnp.zeros((0, 1)) if encoding.view_grid is None else encoding.view_grid
         view_uv = jnp.zeros((0, 2)) if encoding.view_uv is None else encoding.view_uv
+        kept_colours = colours.astype(jnp.float16) if reads_colours else jnp.zeros((0, 3), jnp.float16)
         return (centred, encoding.point_valid, encoding.point_desc.astype(jnp.float16), encoding.global_desc,
-                mean, num_kept, view_grid.astype(jnp.float16), view_uv.astype(jnp.float32))
+                mean, num_kept, view_grid.astype(jnp.float16), view_uv.astype(jnp.float32), kept_colours)
 
     return jax.jit(encode)
+
+
+def reads_point_colours(model_config: ml_collections.ConfigDict) -> bool:
+    """Whether a model reads its submaps' colours (features or the rendered view)."""
+    return bool(model_config.point.get("colour_features", False) or model_config.point.get("view_image", False))
 
 
 def _colours_for(config: ml_collections.ConfigDict, pointcloud_path: str, count: int):
     """The submap's colours when the model reads them (None otherwise); a model trained with colours
     fails on a benchmark without them instead of silently seeing black points."""
-    if not (config.model.point.get("colour_features", False) or config.model.point.get("view_image", False)):
+    if not reads_point_colours(config.model):
         return None
     colours = benchmark.load_submap_colours(pointcloud_path, count)
     if colours is None:
@@ -209,7 +221,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
     encode = encoder(config.model, ident["point_budget"], ident["ipr"])
     image_hw = tuple(config.model.image_hw)
     fields = {name: [] for name in ("points", "valid", "point_desc", "global_desc", "centroid", "K", "num_raw",
-                                    "num_kept", "view_grid", "view_uv")}
+                                    "num_kept", "view_grid", "view_uv", "colours")}
     for index, entry in enumerate(tqdm(entries, desc=f"database {area}", disable=not progress, leave=False)):
         raw = benchmark.load_submap(entry.pointcloud_path)
         _, K = benchmark.load_image(entry.image_path, image_hw, entry.K)  # K scaled like the network input
@@ -219,7 +231,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         pose = np.array(entry.pose_cw, np.float64)
         pose[:3, 3] += pose[:3, :3] @ centre  # the same camera in the host-centred frame
         out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32), colours))
-        centred, kept, point_desc, global_desc, mean, num_kept, view_grid, view_uv = out
+        centred, kept, point_desc, global_desc, mean, num_kept, view_grid, view_uv, kept_colours = out
         fields["points"].append(np.where(kept[:, None], centred, 0.0).astype(np.float32))
         fields["valid"].append(kept)
         fields["point_desc"].append(point_desc)
@@ -230,6 +242,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         fields["num_kept"].append(num_kept)
         fields["view_grid"].append(view_grid)
         fields["view_uv"].append(view_uv)
+        fields["colours"].append(kept_colours)
     meta = {**ident, "areas": [area], "checkpoint_step": int(checkpoint_step),
             "benchmark_root": os.path.abspath(root)}
     arrays = {name: np.stack(values) for name, values in fields.items()}
@@ -243,7 +256,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
 # ---------------------------------------------------------------------------- files
 
 _ARRAYS = ("points", "valid", "point_desc", "global_desc", "centroid", "pose_cw", "K", "num_raw", "num_kept",
-           "view_grid", "view_uv")
+           "view_grid", "view_uv", "colours")
 _STRINGS = ("areas", "image_paths", "pointcloud_paths")
 
 

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from ep2p_jax import compile_cache
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
-from ep2p_jax import metrics, pnp, pose_files, pose_search
+from ep2p_jax import geometry, metrics, pnp, pose_files, pose_search
 from ep2p_jax.data import benchmark
 from ep2p_jax.models import heads
 from ep2p_jax.models.ep2p import EP2PLoc
@@ -154,29 +154,93 @@ def epnp_ransac(x2d: np.ndarray, x3d: np.ndarray, valid: np.ndarray, K: np.ndarr
 
 
 _GATHER = jax.jit(gather_retrieved)
+REFINE_RADIUS = (2.0, 30.0)  # eval.refine_rounds: the first round's poses within this of the estimate (m, deg) ...
+REFINE_SHRINK = 0.6  # ... and every later round's radius this much smaller
+
+
+def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.ndarray, log_prob: np.ndarray,
+            K: np.ndarray, k: int, seed: int, prior_pose=None, prior_radius=REFINE_RADIUS):
+    """`pose_search.search_pose` over the retrieved points (anchor frame) with eval.search_* settings:
+    (pose_local f64[4, 4], score, inliers = points whose class under that pose is their most likely one, >= 1)."""
+    log_prob = np.asarray(log_prob, np.float64).reshape(len(points), -1)
+    groups = np.repeat(np.arange(k), len(points) // k)
+    keep = np.flatnonzero(valid)
+    model = EP2PLoc(config.model)
+    image_hw = tuple(config.model.image_hw)
+    grid_hw = model.patch_grid(image_hw)
+    found = pose_search.search_pose(points[keep], log_prob[keep], K, image_hw, model.stride, grid_hw,
+                                    hypotheses=int(config.eval.search_hypotheses),
+                                    candidates=int(config.eval.search_candidates), groups=groups[keep], seed=seed,
+                                    score=str(config.eval.search_score), prior_pose=prior_pose,
+                                    prior_radius=prior_radius)
+    if not np.all(np.isfinite(found.pose)):
+        return found.pose, -np.inf, 0
+    classes = pose_search.point_classes(found.pose[None], points[keep], K, image_hw, model.stride, grid_hw)[0]
+    agree = (classes > 0) & (classes == np.argmax(log_prob[keep], axis=1))
+    return found.pose, found.log_likelihood, int(agree.sum())
+
+
+def _self_score(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.ndarray, valid: np.ndarray,
+                log_prob: np.ndarray, K: np.ndarray) -> float:
+    """The eval.search_score of `pose` under class log-probabilities computed from that pose."""
+    model = EP2PLoc(config.model)
+    image_hw = tuple(config.model.image_hw)
+    keep = np.flatnonzero(valid)
+    table = pose_search.score_table(np.asarray(log_prob, np.float64).reshape(len(points), -1)[keep],
+                                    str(config.eval.search_score))
+    return float(pose_search.pose_scores(pose[None], points[keep], table, K, image_hw, model.stride,
+                                         model.patch_grid(image_hw))[0])
 
 
 def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: database_lib.DatabaseArrays,
-                    K: np.ndarray) -> tuple[np.ndarray, int]:
+                    K: np.ndarray, reclassify: Callable | None = None) -> tuple[np.ndarray, int]:
     """eval.pnp=likelihood on the host: `pose_search.search_pose` over the retrieved submaps' points
-    (minimal samples within each submap, the likelihood over all of them): (pose_local f64[4, 4] in the
-    anchor frame, inliers = points whose class under that pose is their most likely class, >= 1)."""
+    (minimal samples within each submap, the score over all of them), then eval.refine_rounds rounds of
+    render and compare: `reclassify(pose_local)` -> class log-probabilities of the retrieved points with
+    the submaps encoded from that camera; the search from them (within a shrinking radius of the
+    estimate) replaces the estimate when its own reclassification scores it higher.
+    Returns (pose_local f64[4, 4] in the anchor frame, inliers: see `_search`)."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(out.retrieved)))
-    log_prob = np.asarray(out.class_log_prob, np.float64).reshape(len(points), -1)
-    groups = np.repeat(np.arange(len(out.retrieved)), len(points) // len(out.retrieved))
-    keep = np.flatnonzero(valid)
-    model_config = config.model
-    stride = EP2PLoc(model_config).stride
-    image_hw = tuple(model_config.image_hw)
-    grid_hw = (-(-image_hw[0] // stride), -(-image_hw[1] // stride))
-    found = pose_search.search_pose(points[keep], log_prob[keep], K, image_hw, stride, grid_hw,
-                                    hypotheses=int(config.eval.search_hypotheses),
-                                    candidates=int(config.eval.search_candidates), groups=groups[keep])
-    if not np.all(np.isfinite(found.pose)):
-        return found.pose, 0
-    classes = pose_search.point_classes(found.pose[None], points[keep], K, image_hw, stride, grid_hw)[0]
-    agree = (classes > 0) & (classes == np.argmax(log_prob[keep], axis=1))
-    return found.pose, int(agree.sum())
+    k = len(out.retrieved)
+    pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0)
+    rounds = int(config.eval.refine_rounds)
+    if rounds == 0 or reclassify is None or not np.all(np.isfinite(pose)):
+        return pose, inliers
+    current = None
+    for index in range(rounds):
+        log_prob = reclassify(pose)
+        if current is None:
+            current = _self_score(config, pose, points, valid, log_prob, K)
+        radius = tuple(r * REFINE_SHRINK ** index for r in REFINE_RADIUS)
+        found, _, found_inliers = _search(config, points, valid, log_prob, K, k, seed=index + 1, prior_pose=pose,
+                                          prior_radius=radius)
+        if not np.all(np.isfinite(found)):
+            continue
+        score = _self_score(config, found, points, valid, reclassify(found), K)
+        if score > current:
+            pose, current, inliers = found, score, found_inliers
+    return pose, inliers
+
+
+def make_reclassify(model: EP2PLoc) -> Callable:
+    """Jitted (params, pixels, db, retrieved, pose_local f32[4, 4] (anchor frame), K) -> log q(class)
+    f32[k, B, P + 1]: every retrieved submap encoded again from the camera pose_local (its rendered view,
+    view prior and view features) and classified against the query (eval.refine_rounds)."""
+    def reclassify(params, pixels, db: database_lib.DatabaseArrays, retrieved, pose_local, K):
+        image = model.apply(params, pixels, method=EP2PLoc.encode_image)
+        anchor = retrieved[0]
+        offset = (db.centroid_hi[retrieved] - db.centroid_hi[anchor]) + (db.centroid_lo[retrieved] - db.centroid_lo[anchor])
+
+        def one(args):
+            points, valid, colours, origin = args
+            camera = geometry.pose_in_frame(pose_local, origin)  # the estimate in this submap's frame
+            encoding = model.apply(params, points, valid, colours.astype(jnp.float32), camera, K,
+                                   method=EP2PLoc.encode_points)
+            logits = model.apply(params, encoding.point_desc, image.patch_desc, image.global_desc, encoding.view_grid,
+                                 encoding.view_uv, method=EP2PLoc.classify_patches)
+            return jax.nn.log_softmax(logits, -1)
+        return jax.lax.map(one, (db.points[retrieved], db.valid[retrieved], db.colours[retrieved], offset))
+    return jax.jit(reclassify)
 
 
 # ---------------------------------------------------------------------------- the jitted core
@@ -295,6 +359,17 @@ def huber_delta_at_test(config: ml_collections.ConfigDict) -> float:
 
 
 _CORES: dict = {}
+_RECLASSIFIERS: dict = {}
+
+
+def _reclassifier(config: ml_collections.ConfigDict) -> Callable:
+    key = config_lib.to_json(config.model)
+    if key not in _RECLASSIFIERS:
+        if not database_lib.reads_point_colours(config.model):
+            raise ValueError("eval.refine_rounds needs a model that reads its submaps from a camera "
+                             "(model.point.view_image / view_prior / view_features with colours)")
+        _RECLASSIFIERS[key] = make_reclassify(EP2PLoc(config.model))
+    return _RECLASSIFIERS[key]
 
 
 def _core(config: ml_collections.ConfigDict, solver: str):
@@ -347,7 +422,14 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
             return out
         out = jax.device_get(out)
         if solver == "likelihood":
-            pose_local, inliers = likelihood_pose(config, out, db, np.asarray(query.K))
+            reclassify = None
+            if int(config.eval.refine_rounds) > 0:
+                refine_fn = _reclassifier(config)
+                pixels, K32 = jnp.asarray(query.pixels, jnp.float32), jnp.asarray(query.K, jnp.float32)
+                retrieved = jnp.asarray(out.retrieved)
+                reclassify = lambda pose: np.asarray(refine_fn(params, pixels, db, retrieved,  # noqa: E731
+                                                               jnp.asarray(pose, jnp.float32), K32))
+            pose_local, inliers = likelihood_pose(config, out, db, np.asarray(query.K), reclassify)
         else:
             pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
                                               float(config.eval.ransac_threshold_px))

@@ -164,6 +164,50 @@ def test_likelihood_solver_finds_the_pose_that_injected_class_probabilities_poin
     assert inliers >= 0.5 * np.sum((classes > 0) & np.asarray(valid))
 
 
+def test_refine_rounds_keep_a_pose_only_when_its_own_reclassification_scores_it_higher(setup):
+    """eval.refine_rounds with a stand-in reclassifier: from any camera, distributions peaked at the
+    classes under the true pose (90 % of the peaks right) for cameras near the truth, and at the classes
+    under a wrong pose otherwise. Starting from a coarse first estimate, the rounds move to the truth."""
+    from ep2p_jax import pose_search
+    from ep2p_jax.models.ep2p import EP2PLoc
+
+    config, params, db, arrays = setup
+    refined = config.copy_and_resolve_references()
+    with refined.unlocked():
+        refined.eval.refine_rounds = 2
+        refined.eval.search_hypotheses = 600
+    model = EP2PLoc(config.model)
+    image_hw, stride, grid_hw = tuple(config.model.image_hw), model.stride, model.patch_grid(config.model.image_hw)
+    anchor = 0
+    retrieved = np.array([(anchor + i) % db.size for i in range(min(config.eval.top_k, db.size))])
+    truth = _local(db.pose_cw[anchor], db.centroid[anchor])
+    points, valid, _ = (np.asarray(a) for a in localize.gather_retrieved(arrays, jnp.asarray(retrieved)))
+    classes_total = 1 + int(np.prod(grid_hw))
+    rng = np.random.default_rng(3)
+
+    def peaked(pose, share):
+        classes = pose_search.point_classes(pose[None], points, db.K[anchor], image_hw, stride, grid_hw)[0]
+        peak = np.where(rng.random(len(classes)) < share, classes, rng.integers(0, classes_total, len(classes)))
+        q = np.full((len(classes), classes_total), 0.3 / (classes_total - 1))
+        q[np.arange(len(classes)), peak] = 0.7
+        return np.log(q).reshape(len(retrieved), -1, classes_total)
+
+    coarse = truth.copy()
+    coarse[:3, 3] += np.array([0.25, 0.0, 0.0])
+
+    def reclassify(pose):  # a better picture of the truth from a camera near it
+        near = np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.4
+        return peaked(truth, 0.9) if near else peaked(coarse, 0.9)
+
+    out = localize.LocalizeOutput(*([None] * len(localize.LocalizeOutput._fields)))._replace(
+        retrieved=retrieved, class_log_prob=peaked(coarse, 0.6))
+    first, _ = localize.likelihood_pose(config, out, arrays, db.K[anchor])  # refine_rounds = 0
+    final, inliers = localize.likelihood_pose(refined, out, arrays, db.K[anchor], reclassify)
+    first_error, final_error = (float(geometry.pose_errors(p, truth)[0]) for p in (first, final))
+    assert final_error < 0.1 < first_error, (first_error, final_error)
+    assert inliers > 0
+
+
 def test_match_by_confidence_takes_the_most_probable_matches(setup, localize_fn):
     """eval.match_by = "match": every valid point competes at its best patch, ranked by p(in image)
     p(best patch | in image), recomputed here from the model's logits; the in_image reading only
