@@ -14,6 +14,7 @@ import ml_collections
 import orbax.checkpoint as ocp
 
 from ep2p_jax import config as config_lib
+from ep2p_jax import distributed
 
 
 def checkpoint_manager(workdir: str, config: ml_collections.ConfigDict, create: bool = True) -> ocp.CheckpointManager:
@@ -48,9 +49,10 @@ def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None
             print(f"warning: checkpoint {bad} in {manager.directory} does not restore ({str(first_error)[:200]}); "
                   f"using checkpoint {candidate}" + (f" and keeping the unreadable one as corrupt-{bad}"
                                                      if set_aside else ""), file=sys.stderr)
-            if set_aside:
+            if set_aside and distributed.is_primary():  # one process renames; the others wait for it
                 os.replace(os.path.join(manager.directory, str(bad)), os.path.join(manager.directory, f"corrupt-{bad}"))
         if unreadable and set_aside:
+            distributed.barrier("set_aside")
             manager.reload()
         return restored, int(candidate)
     raise CheckpointMismatchError(

@@ -7,6 +7,7 @@ DIR/loss_curves.png; resumes automatically from the latest checkpoint in DIR.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -14,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from typing import Any
 
 import jax
@@ -28,6 +30,7 @@ from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from ep2p_jax import compile_cache
+from ep2p_jax import distributed
 from ep2p_jax.checkpoints import (CheckpointMismatchError, MetricsLog, WorkdirBusyError, checkpoint_manager,  # noqa: F401
                                   config_difference, read_metrics, restore_latest, workdir_lock)
 from ep2p_jax.data.areas import ensure_benchmark, resolve_areas  # noqa: F401 (part of train's API)
@@ -51,15 +54,22 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def maybe_initialize_distributed() -> None:
-    """Multi-host: JAX's standard multi-process environment -> jax.distributed.initialize()."""
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") and int(os.environ.get("JAX_NUM_PROCESSES", "1")) > 1:
-        jax.distributed.initialize()
+    """Multi-process: JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID ->
+    jax.distributed.initialize() (`distributed.initialize_from_env`); nothing otherwise."""
+    if distributed.initialize_from_env():
+        print(f"process {jax.process_index()} of {jax.process_count()}: {jax.local_device_count()} local "
+              f"device(s), {jax.device_count()} in all", file=sys.stderr, flush=True)
 
 
 def make_mesh(num_devices: int) -> jax.sharding.Mesh:
+    """The data-parallel mesh over the first `num_devices` devices (0: all); a multi-process run
+    spans every device of every process (jax.devices() lists them, process 0's first)."""
     devices = jax.devices()
     if num_devices < 0 or num_devices > len(devices):
         raise ValueError(f"train.num_devices={num_devices}, but {len(devices)} devices are visible")
+    if jax.process_count() > 1 and num_devices not in (0, len(devices)):
+        raise ValueError(f"train.num_devices={num_devices}, but a run of {jax.process_count()} processes trains on "
+                         f"every device of every process: pass --config.train.num_devices=0 (or {len(devices)})")
     chosen = devices if num_devices == 0 else devices[:num_devices]
     return jax.sharding.Mesh(np.asarray(chosen), (AXIS,))
 
@@ -186,11 +196,17 @@ def compile_train_step(train_step, mesh: jax.sharding.Mesh):
 
 
 def shard_batch(batch: batching.Batch, mesh: jax.sharding.Mesh) -> batching.Batch:
+    """The global batch split along AXIS. Every process loads the same global batch (a function of
+    (seed, step)) and device_put of a host array keeps each process's own slices of it."""
     sharding = NamedSharding(mesh, P(AXIS))
     return batching.Batch(*(jax.device_put(np.asarray(field), sharding) for field in batch))
 
 
 def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
+    """tree on every device of the mesh. Across processes only host values can be put (each process
+    holds the same: one seed, one checkpoint), so device arrays go through the host first."""
+    if jax.process_count() > 1:
+        tree = jax.device_get(tree)
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
@@ -269,11 +285,15 @@ def _check_finite(metrics: dict, step: int, skipped_in_a_row: int = 0) -> None:
 
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True) -> dict:
-    """Train to config.train.num_steps in `workdir` (resuming), return the last logged metrics."""
+    """Train to config.train.num_steps in `workdir` (resuming), return the last logged metrics.
+
+    In a multi-process run every process calls this with the same config and workdir: process 0
+    holds the lock and writes the files, every process loads the same global batches and takes
+    part in each checkpoint save (orbax writes each array once)."""
     config_lib.validate(config)
     maybe_initialize_distributed()
     os.makedirs(workdir, exist_ok=True)
-    with workdir_lock(workdir):
+    with workdir_lock(workdir) if distributed.is_primary() else contextlib.nullcontext():
         return _train_locked(config, workdir, progress)
 
 
@@ -291,7 +311,12 @@ def initial_state(config: ml_collections.ConfigDict, workdir: str, rng: jax.Arra
 
 
 def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: bool) -> dict:
-    ensure_benchmark(config)
+    primary = distributed.is_primary()
+    if primary:  # the others wait: a synthetic benchmark is generated once
+        ensure_benchmark(config)
+    distributed.barrier("benchmark")
+    if not primary:
+        ensure_benchmark(config)  # it is there (or, without a shared disk, generated identically)
     train_areas, test_areas = resolve_areas(config)
     with config.unlocked():
         config.data.train_areas, config.data.test_areas = train_areas, test_areas
@@ -314,6 +339,9 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
             f"--overwrite) or set --config.model.point.colour_features=False")
 
     # -- model, optimizer, state (restored when the workdir has a checkpoint)
+    # Wait for the slowest loader: the first collective across processes (orbax's, in the manager)
+    # sets up XLA's CPU collectives, which give up after 30 s without the others.
+    distributed.barrier("data")
     root_rng = jax.random.PRNGKey(config.seed)
     model, optimizer, state, start_step, manager = initial_state(config, workdir, jax.random.fold_in(root_rng, 0))
     config_path = os.path.join(workdir, "config.json")
@@ -321,16 +349,18 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
         raise ValueError(f"{workdir} holds a checkpoint at step {start_step}, beyond train.num_steps = "
                          f"{config.train.num_steps}: pass --config.train.num_steps={start_step} or more to continue "
                          f"it, or another --workdir (nothing was changed)")
-    config_lib.write_config(config, config_path)  # only now: a refused resume leaves the workdir as it was
+    if primary:
+        config_lib.write_config(config, config_path)  # only now: a refused resume leaves the workdir as it was
     state = replicate(state, mesh)
     train_step = compiled_train_step(model, optimizer, config, mesh)
     step_rng = jax.random.fold_in(root_rng, 1)
 
     # -- loop
     num_steps = config.train.num_steps
-    log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), start_step)
-    bar = tqdm(total=num_steps, initial=start_step, desc="train", disable=not progress, dynamic_ncols=True)
-    last, step, skipped_in_a_row = {}, start_step, 0
+    log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), start_step) if primary else None
+    bar = tqdm(total=num_steps, initial=start_step, desc="train", disable=not (progress and primary),
+               dynamic_ncols=True)
+    last, step, skipped_in_a_row, lost = {}, start_step, 0, False
     window_start, window_steps = time.perf_counter(), 0
     try:
         for step, host_batch in batching.iterate_batches(data, config.seed, config.train.batch_size, start_step,
@@ -344,14 +374,15 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
             if done % config.train.log_every == 0 or done == num_steps:
                 steps_per_s = window_steps / max(time.perf_counter() - window_start, 1e-9)
                 last = {"step": done, **metrics, "steps_per_s": steps_per_s}
-                log.write(last)
+                if log:
+                    log.write(last)
                 window_start, window_steps = time.perf_counter(), 0
                 bar.set_postfix(loss=f"{metrics['loss']:.3f}", acc=f"{metrics['patch_accuracy']:.2f}",
                                 steps_s=f"{steps_per_s:.2f}")
             bar.update(1)
             if done % config.train.checkpoint_every == 0 or done == num_steps:
                 manager.save(done, args=ocp.args.StandardSave(state))
-            if _TERMINATE.is_set():
+            if distributed.any_process(_TERMINATE.is_set()):  # processes stop at the same step
                 raise _Terminated("SIGTERM")
     except KeyboardInterrupt:
         completed = int(jax.device_get(state["step"]))
@@ -360,11 +391,21 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
         manager.wait_until_finished()
         print(f"\ninterrupted: saved a checkpoint at step {completed} in {workdir}/checkpoints", file=sys.stderr)
         raise
+    except Exception as error:
+        if not distributed.is_lost_peer(error):
+            raise
+        lost = True  # no wait for a save in flight: its barriers would wait for the dead process
+        raise distributed.lost_peer_error(
+            error, f"during step {step + 1}", f"; the latest checkpoint in {workdir}/checkpoints is "
+            f"{manager.latest_step() or 'none'}") from error
     finally:
         bar.close()
-        log.close()
-        manager.wait_until_finished()
-    plot_loss_curves(workdir)
+        if log:
+            log.close()
+        if not lost:
+            manager.wait_until_finished()
+    if primary:
+        plot_loss_curves(workdir)
     return last
 
 
@@ -400,24 +441,46 @@ def main(argv: list[str] | None = None) -> int:
     args, overrides = parse_args(sys.argv[1:] if argv is None else argv)
     compile_cache.enable_persistent_cache()
     workdir = args.workdir or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
+    if distributed.launched_multiprocess():  # Ctrl-C reaches each process at another moment: stop
+        signal.signal(signal.SIGINT, _request_termination)  # them all at one step boundary instead
     try:
         config = config_lib.apply_overrides(config_lib.load_config_file(args.config), overrides)
         last = train(config, workdir)
-    except (NonFiniteLossError, ValueError, FileNotFoundError) as error:  # bad config or data: one line
+    except Exception as error:
+        if distributed.is_lost_peer(error) and not isinstance(error, distributed.ProcessLostError):
+            error = distributed.lost_peer_error(error, "")  # outside the loop: at start, at a barrier
+        if not isinstance(error, (NonFiniteLossError, ValueError, FileNotFoundError, distributed.ProcessLostError)):
+            if not distributed.is_multiprocess():
+                raise
+            traceback.print_exc()  # and no shutdown barrier, which would wait for the others
+            distributed.exit_now(1)
         if os.environ.get("EP2P_JAX_TRACEBACK") == "1":  # the full traceback when asked for
             raise
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+        print(f"error: {error}", file=sys.stderr)  # bad config or data, a lost process: one line
+        return _exit_code(1)
     except _Terminated:
-        return 143
+        return _exit_code(143)
     except KeyboardInterrupt:
-        return 130
+        return _exit_code(130)
+    if not distributed.is_primary():
+        return 0
     print(json.dumps({"workdir": workdir, **last}, indent=2))
     if config.eval.get("after_training", False):  # the main job: database, evaluation, results table
+        if distributed.is_multiprocess():
+            print(f"note: evaluation runs in one process: python -m ep2p_jax.evaluate {args.config} --workdir "
+                  f"{workdir}", file=sys.stderr)
+            return 0
         from ep2p_jax import evaluate
 
         evaluate.after_training(config, workdir)
     return 0
+
+
+def _exit_code(code: int) -> int:
+    """code; a multi-process run exits at once (`distributed.exit_now`)."""
+    if distributed.is_multiprocess():
+        distributed.exit_now(code)
+    return code
 
 
 if __name__ == "__main__":
