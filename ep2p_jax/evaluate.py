@@ -210,7 +210,7 @@ def pair_accuracies(config: ml_collections.ConfigDict, params, db: database_lib.
 def _check_model_matches_workdir(config: ml_collections.ConfigDict, workdir: str) -> None:
     path = os.path.join(workdir, "config.json")
     if os.path.isfile(path):
-        trained = config_lib.from_json(path)
+        trained = localize_lib.workdir_config(workdir)  # a torn or unreadable file: one clear error
         if config_lib.to_json(trained.model) != config_lib.to_json(config.model):
             raise ValueError(f"the config's model differs from the one trained in {workdir} ({path}); evaluate with "
                              f"the config used for training")

@@ -124,3 +124,12 @@ def test_read_side_modules_do_not_import_the_trainer():
             "ep2p_jax.train_state, ep2p_jax.data.areas; print('ep2p_jax.train' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_evaluate_names_a_torn_config_json_instead_of_a_json_traceback(tmp_path):
+    from ep2p_jax import evaluate
+
+    (tmp_path / "config.json").write_text('{"seed": 0, "model": {"image_hw": [64,')  # cut mid-write
+    config = tiny_config(str(tmp_path), 1)
+    with pytest.raises(ValueError, match=r"config.json is not a readable config .*rerun training"):
+        evaluate._check_model_matches_workdir(config, str(tmp_path))
