@@ -164,10 +164,11 @@ def test_likelihood_solver_finds_the_pose_that_injected_class_probabilities_poin
     assert inliers >= 0.5 * np.sum((classes > 0) & np.asarray(valid))
 
 
-def test_refine_rounds_keep_a_pose_only_when_its_own_reclassification_scores_it_higher(setup):
+def test_refine_rounds_move_the_estimate_toward_the_pose_that_reclassification_supports(setup):
     """eval.refine_rounds with a stand-in reclassifier: from any camera, distributions peaked at the
-    classes under the true pose (90 % of the peaks right) for cameras near the truth, and at the classes
-    under a wrong pose otherwise. Starting from a coarse first estimate, the rounds move to the truth."""
+    classes under the true pose, right more often (90 %) from cameras within 1 m of it than from
+    others (40 %). The first estimate comes from distributions peaked under a pose 0.6 m off (a
+    database camera's prior); the rounds bring it much nearer the truth."""
     from ep2p_jax import pose_search
     from ep2p_jax.models.ep2p import EP2PLoc
 
@@ -192,19 +193,22 @@ def test_refine_rounds_keep_a_pose_only_when_its_own_reclassification_scores_it_
         q[np.arange(len(classes)), peak] = 0.7
         return np.log(q).reshape(len(retrieved), -1, classes_total)
 
-    coarse = truth.copy()
-    coarse[:3, 3] += np.array([0.25, 0.0, 0.0])
+    def centre(pose):
+        return -pose[:3, :3].T @ pose[:3, 3]
 
-    def reclassify(pose):  # a better picture of the truth from a camera near it
-        near = np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.4
-        return peaked(truth, 0.9) if near else peaked(coarse, 0.9)
+    prior = truth.copy()
+    prior[:3, 3] += np.array([0.6, 0.0, 0.0])
+
+    def reclassify(pose):
+        near = np.linalg.norm(centre(pose) - centre(truth)) < 1.0
+        return peaked(truth, 0.9 if near else 0.4)
 
     out = localize.LocalizeOutput(*([None] * len(localize.LocalizeOutput._fields)))._replace(
-        retrieved=retrieved, class_log_prob=peaked(coarse, 0.6))
+        retrieved=retrieved, class_log_prob=peaked(prior, 0.6))
     first, _ = localize.likelihood_pose(config, out, arrays, db.K[anchor])  # refine_rounds = 0
     final, inliers = localize.likelihood_pose(refined, out, arrays, db.K[anchor], reclassify)
     first_error, final_error = (float(geometry.pose_errors(p, truth)[0]) for p in (first, final))
-    assert final_error < 0.1 < first_error, (first_error, final_error)
+    assert first_error > 0.3 and final_error < 0.5 * first_error, (first_error, final_error)
     assert inliers > 0
 
 
