@@ -6,12 +6,12 @@ Generates the `default` synthetic benchmark in data/synthetic_default when it is
 (5 areas: 4 for training, 1 unseen for testing; 128x128 images, 4,096-point submaps; a few
 minutes on a 2-core CPU), trains, then builds the database of the unseen area, localizes its
 queries and prints the results table (runs/synthetic/eval/results.md; `eval.after_training`).
-Expected on a 2-core CPU (measured, README "Main job"): 16-20 minutes end to end with the
+Expected on a 2-core CPU (measured, README "Results"): 16-20 minutes end to end with the
 data present (600 steps of batch 4 in ~14-18 min, 1.2-1.7 s per step, then 70 held-out queries
 at ~85 ms), plus 3-6 minutes of generation the first time, ~6 GB of memory. Expected result
 today: only partly trained — held-out global recall@1 / @25 about 24 / 91 %, but the patch
 classifier stays at the always-"not in image" baseline (the best patch of in-image points is
-right 3.5-5 % of the time against 1.6 % chance), so recall is 0 (issue #15: README "Main job",
+right 3.5-5 % of the time against 1.6 % chance), so recall is 0 (issue #15: docs/training-notes.md "Main job",
 docs/probes.md). With `--config.model.point.colour_features=True` (a benchmark generated since
 format 2 has the colours) the same run reaches 7-8 % on held-out pairs after 1,000-2,000 steps.
 The paper's ablations on the same run:

@@ -87,7 +87,9 @@ def test_poses_txt_has_every_query_in_the_long_term_visual_localization_format(e
         scored = np.array([float(v) for v in row["pose_cw"].split()]).reshape(4, 4)
         # a diverged PnP returns no rotation (the tiny run's 6-step model has such queries)
         is_pose = np.isfinite(scored).all() and np.abs(scored[:3, :3].T @ scored[:3, :3] - np.eye(3)).max() < 1e-3
-        expected = scored if is_pose else database_views[int(row["retrieved"].split()[0])].pose_cw
+        expected = scored.copy() if is_pose else database_views[int(row["retrieved"].split()[0])].pose_cw.copy()
+        # a float32 estimate is ~1e-6 off orthonormal: the file holds its nearest rotation (scipy's here)
+        expected[:3, :3] = Rotation.from_matrix(expected[:3, :3]).as_matrix()
         np.testing.assert_allclose(pose, expected, atol=1e-6)
 
 

@@ -99,7 +99,7 @@ def synthetic() -> ml_collections.ConfigDict:
     c.image.num_heads = (2, 4, 8)  # head width 24, as Swin-S's 32 scaled with C
     c.image.window = 8  # 4x4, 2x2, 1x1 windows per stage (the paper's 32 at 270 tokens is ~8.4 per side)
     c.point.voxel_size = 0.1  # synthetic maps are sampled ~10 cm apart (4,096 pts per view)
-    # ours, for the from-scratch CPU budget (README "Main job"): where a patch lies in the image and
+    # ours, for the from-scratch CPU budget (docs/training-notes.md, "Main job"): where a patch lies in the image and
     # a point in its submap. Main job, unseen area, training-style pairs, best patch of in-image
     # points at step 600: 5.1 % (top-5 21.6 %) with both (and all training-area images), 2.2 %
     # (11.6 %) without; chance 1.6 % (7.8 %).
@@ -134,7 +134,7 @@ def tiny() -> ml_collections.ConfigDict:
     c.image.window = 4  # 4x4 windows of 4 tokens at stage 1: exercises shifts and masks
     c.image.absolute_position = False  # tests run the image encoder at other sizes too
     # off: with it the 2-device run's KL drifted 1.04e-4 (relative) from 1 device by step 4, past
-    # the 1e-4 the equality test allows (the Monte-Carlo KL amplifies rounding; see README)
+    # the 1e-4 the equality test allows (the Monte-Carlo KL amplifies rounding; docs/performance.md, PnP)
     c.point.coordinate_scale = 0.0
     c.point.layers = (1, 0, 0, 1, 0, 0, 0, 1)  # one block in the encoder, bottleneck and decoder
     c.point.planes = (8, 8, 16, 16, 16, 8, 8, 8)  # narrow
