@@ -11,6 +11,10 @@ the database uses the submap's own camera. Here:
 
   oracle      the camera moved a fraction --blend of the way to the query's true pose: top-1 of the
               in-image points at their true patch (how much a better camera helps the classifier);
+  landscape   (--landscape N) the self-consistency score (the "gain" of a camera under the classifier
+              run from that camera) at the submap's own camera, halfway, the true pose, and N cameras
+              as far from the true pose as the own camera is, in random directions: whether render
+              and compare can tell the truth from its neighbours;
   rounds      start from the submap's own camera; each round encodes the submap from the current
               estimate, classifies, and takes `pose_search.search_pose` (score "gain", poses within
               (2 m, 30 deg) of the current one) as the next estimate: recall at (0.1 m, 1 deg),
@@ -45,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="found: every round takes the search's pose; consistent: the round keeps whichever of the "
                              "current and the found pose scores higher under the classifier run from that pose")
     parser.add_argument("--shrink", type=float, default=1.0, help="the prior radius is multiplied by this every round")
+    parser.add_argument("--landscape", type=int, default=0,
+                        help="score the true pose against this many random cameras as far from it as the own camera")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
@@ -89,6 +95,18 @@ def main(argv: list[str] | None = None) -> int:
         return float(pose_search.pose_scores(pose[None], pair.points[valid], table, pair.query_K, image_hw,
                                              model.stride, grid_hw)[0])
 
+    def perturbed(truth, position_m, rotation_deg, rng):
+        """A camera position_m from truth's centre and rotation_deg from its rotation, random directions."""
+        from scipy.spatial.transform import Rotation
+        axis, step = rng.normal(size=3), rng.normal(size=3)
+        delta = Rotation.from_rotvec(np.deg2rad(rotation_deg) * axis / np.linalg.norm(axis)).as_matrix()
+        R = delta @ truth[:3, :3]
+        centre = -truth[:3, :3].T @ truth[:3, 3] + position_m * step / np.linalg.norm(step)
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = R, -R @ centre
+        return pose
+
+    landscape = []  # per pair: [own, half, true, random...] self-consistency scores
     hits = {b: [0, 0] for b in blends}
     round_errors = [[] for _ in range(args.rounds + 1)]
     pairs = 0
@@ -104,6 +122,16 @@ def main(argv: list[str] | None = None) -> int:
             best, _ = jax.device_get(classify(*inputs, camera, view_K))
             hits[fraction][0] += int(np.sum(best[pair.inside] == pair.label[pair.inside]))
             hits[fraction][1] += int(pair.inside.sum())
+        if args.landscape:
+            valid_ = np.flatnonzero(pair.valid)
+            own, truth = np.asarray(pair.view_pose, np.float64), np.asarray(pair.query_pose, np.float64)
+            half = np.asarray(blend(own.astype(np.float32), truth.astype(np.float32), np.float32(0.5)), np.float64)
+            position_m, rotation_deg = error(own, truth)
+            rng = np.random.default_rng(pairs)
+            cameras = [own, half, truth] + [perturbed(truth, position_m, rotation_deg, rng)
+                                            for _ in range(args.landscape)]
+            landscape.append([self_score(c, pair, valid_, jax.device_get(classify(*inputs, c.astype(np.float32), view_K))[1])
+                              for c in cameras])
         estimate = np.asarray(pair.view_pose, np.float64)
         round_errors[0].append(error(estimate, pair.query_pose))
         valid = np.flatnonzero(pair.valid)
@@ -128,6 +156,17 @@ def main(argv: list[str] | None = None) -> int:
             round_errors[round_index + 1].append(error(estimate, pair.query_pose))
 
     oracle = {f"{b:g}": 100.0 * h[0] / max(h[1], 1) for b, h in hits.items()}
+    summary = None
+    if landscape:
+        table_ = np.array(landscape)
+        own_s, half_s, true_s, random_s = table_[:, 0], table_[:, 1], table_[:, 2], table_[:, 3:]
+        summary = {"true_above_own_pct": 100.0 * float(np.mean(true_s > own_s)),
+                   "half_above_own_pct": 100.0 * float(np.mean(half_s > own_s)),
+                   "true_above_every_random_pct": 100.0 * float(np.mean(true_s > random_s.max(1))),
+                   "own_above_every_random_pct": 100.0 * float(np.mean(own_s > random_s.max(1))),
+                   "true_rank_mean": float(np.mean(1 + (random_s > true_s[:, None]).sum(1))),
+                   "chance_rank_mean": (args.landscape + 2) / 2.0, "random_cameras": args.landscape,
+                   "scores": table_.tolist()}
     rows = []
     for index, errors in enumerate(round_errors):
         position, rotation = (np.array(e, float) for e in zip(*errors))
@@ -136,13 +175,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"render-and-compare on {pairs} held-out pairs of {args.workdir} (step {step})")
     print("oracle camera (fraction of the way to the true pose) -> top-1 in image: "
           + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle.items()))
+    if summary:
+        print(f"self-consistency: true > own camera {summary['true_above_own_pct']:.1f} %, halfway > own "
+              f"{summary['half_above_own_pct']:.1f} %, true > all {args.landscape} random cameras as far as the own one "
+              f"{summary['true_above_every_random_pct']:.1f} % (own > all: {summary['own_above_every_random_pct']:.1f} %), "
+              f"true's mean rank {summary['true_rank_mean']:.2f} (chance {summary['chance_rank_mean']:.2f})")
     print(f"{'round':>5s} | {'0.1m 1deg':>9s} | {'0.25m 2deg':>10s} | {'1m 5deg':>8s} | {'median m':>8s} | {'median deg':>10s}")
     for row in rows:
         print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
               f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
     result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "oracle_top1_in_image": oracle,
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
-              "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink, "seconds": time.perf_counter() - start}
+              "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
+              "landscape": summary, "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))
     write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"render_refine_{name}.json"), result)
     return 0

@@ -147,6 +147,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(loss.patch_loss in losses.PATCH_LOSSES, "loss.patch_loss", f"one of {losses.PATCH_LOSSES}")
     need(loss.visibility_weight >= 0, "loss.visibility_weight", ">= 0")
     need(0.0 <= loss.render_pose_blend <= 1.0, "loss.render_pose_blend", "in [0, 1]")
+    need(loss.render_pose_jitter_m >= 0, "loss.render_pose_jitter_m", ">= 0 metres")
+    need(0 <= loss.render_pose_jitter_deg <= 180, "loss.render_pose_jitter_deg", "degrees in [0, 180]")
     for key in ("pixel_start_step", "kl_start_step"):
         need(int(loss[key]) >= 0, f"loss.{key}", "a step >= 0 (0 = from the start)")
     need(0 <= data.augment_yaw_deg <= 180, "data.augment_yaw_deg", "degrees in [0, 180]")
@@ -271,6 +273,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # > 0: each training item's point encoder sees its submap from a camera moved t ~ U(0, this) of the
     # way from the submap's own to the query's true pose (losses.blended_view_pose); 0 = the paper's setting
     config.loss.render_pose_blend = 0.0
+    # with render_pose_blend > 0: that camera then moved by up to this many metres and turned by up to
+    # this many degrees in random directions (losses.jitter_pose), as a pose estimate's error is
+    config.loss.render_pose_jitter_m = 0.0
+    config.loss.render_pose_jitter_deg = 0.0
     config.loss.kl_start_step = 0
 
     config.train = ml_collections.ConfigDict()

@@ -301,14 +301,40 @@ def kl_normaliser(ema: jax.Array, step: jax.Array, batch_cost: jax.Array, moment
 
 
 RENDER_BLEND_STREAM = 0x5EED  # fold_in tag: the blend's draw never reuses an item's other random numbers
+RENDER_JITTER_STREAM = 0x5EEE  # and the jitter's (loss.render_pose_jitter_*) neither
 
 
-def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, *, most: float) -> jax.Array:
+def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, *, most: float,
+                      jitter_m: float = 0.0, jitter_deg: float = 0.0) -> jax.Array:
     """The camera the point encoder renders and projects from (loss.render_pose_blend): the submap's
-    own camera moved a fraction t ~ U(0, most) of the way to the query's true one (geometry.blend_poses).
-    At test time the same encoder is given the current pose estimate (pose refinement)."""
+    own camera moved a fraction t ~ U(0, most) of the way to the query's true one (geometry.blend_poses),
+    then (loss.render_pose_jitter_m / _deg) its centre moved by up to jitter_m and its orientation
+    turned by up to jitter_deg, uniform magnitudes in random directions. At test time the same
+    encoder is given the current pose estimate (pose refinement), whose error has any direction."""
     t = most * jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), view_pose.dtype)
-    return geometry.blend_poses(view_pose, pose_gt, t)
+    pose = geometry.blend_poses(view_pose, pose_gt, t)
+    if jitter_m <= 0 and jitter_deg <= 0:
+        return pose
+    key_move, key_turn = jax.random.split(jax.random.fold_in(rng, RENDER_JITTER_STREAM))
+    return jitter_pose(pose, key_move, key_turn, jitter_m, jitter_deg)
+
+
+def jitter_pose(pose: jax.Array, key_move: jax.Array, key_turn: jax.Array, most_m: float, most_deg: float
+                ) -> jax.Array:
+    """T_cw f[4, 4] with its camera centre moved by u most_m and its camera->world rotation turned by
+    u' most_deg (u, u' ~ U(0, 1)), each along a uniformly random direction."""
+    def direction_and_size(key, most):
+        k_dir, k_size = jax.random.split(key)
+        direction = jax.random.normal(k_dir, (3,), pose.dtype)
+        direction = direction / jnp.maximum(jnp.linalg.norm(direction), 1e-12)
+        return direction * most * jax.random.uniform(k_size, (), pose.dtype)
+
+    move = direction_and_size(key_move, most_m)
+    turn = direction_and_size(key_turn, jnp.deg2rad(most_deg))
+    rot_wc = geometry.so3_exp(turn) @ pose[:3, :3].T
+    centre = geometry.camera_centre(pose) + move
+    rot = rot_wc.T
+    return geometry.make_pose(rot, -rot @ centre)
 
 
 def total_loss(params, model, images, K, area, positives, item_rngs, config, axis_name=None, kl_state=None):
@@ -331,7 +357,9 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
 
     view_pose = positives.view_pose
     if config.loss.render_pose_blend > 0:  # render-and-compare training: the view camera nearer the query
-        view_pose = jax.vmap(functools.partial(blended_view_pose, most=float(config.loss.render_pose_blend)))(
+        view_pose = jax.vmap(functools.partial(
+            blended_view_pose, most=float(config.loss.render_pose_blend),
+            jitter_m=float(config.loss.render_pose_jitter_m), jitter_deg=float(config.loss.render_pose_jitter_deg)))(
             positives.view_pose, positives.pose_gt, item_rngs)
     image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours,
                                                 view_pose, positives.view_K))

@@ -236,3 +236,43 @@ def test_from_step_runs_the_term_only_from_its_start():
     assert float(losses._from_step(jnp.int32(0), 0, term, skipped)) == 3.0  # start 0: no cond, always on
     grad = jax.grad(lambda x, step: losses._from_step(step, 5, lambda: x * x, lambda: jnp.zeros(())), 0)
     assert float(grad(2.0, jnp.int32(4))) == 0.0 and float(grad(2.0, jnp.int32(6))) == 4.0
+
+
+def test_render_pose_jitter_moves_and_turns_within_its_bounds_in_every_direction():
+    """losses.blended_view_pose with a jitter: the blended camera (scipy-independent check: jitter 0
+    gives geometry.blend_poses exactly), then centre moves <= jitter_m and rotations <= jitter_deg
+    (measured with scipy), uniform magnitudes (mean ~ half the bound) and no preferred direction."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        own, truth = np.eye(4), np.eye(4)
+        own[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        own[:3, 3], truth[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+        keys = jax.random.split(jax.random.PRNGKey(0), 2000)
+        def draw(jitter_m, jitter_deg):
+            return np.asarray(jax.jit(jax.vmap(lambda key: losses.blended_view_pose(
+                jnp.asarray(own), jnp.asarray(truth), key, most=0.5, jitter_m=jitter_m, jitter_deg=jitter_deg)))(keys))
+        plain, jittered = draw(0.0, 0.0), draw(0.8, 12.0)
+    centre = lambda p: -np.swapaxes(p[:, :3, :3], 1, 2) @ p[:, :3, 3:4]  # noqa: E731
+    moves = (centre(jittered) - centre(plain))[..., 0]
+    turns = Rotation.from_matrix(np.swapaxes(jittered[:, :3, :3], 1, 2)) * Rotation.from_matrix(
+        np.swapaxes(plain[:, :3, :3], 1, 2)).inv()
+    angles = np.degrees(turns.magnitude())
+    distance = np.linalg.norm(moves, axis=1)
+    assert distance.max() <= 0.8 + 1e-9 and angles.max() <= 12.0 + 1e-9
+    assert abs(distance.mean() - 0.4) < 0.03 and abs(angles.mean() - 6.0) < 0.4
+    # isotropic: the mean direction of the moves and of the rotation axes is near zero
+    assert np.linalg.norm((moves / distance[:, None]).mean(0)) < 0.1
+    assert np.linalg.norm((turns.as_rotvec() / np.radians(angles)[:, None]).mean(0)) < 0.1
+    # the rotations stay rotations, and jitter 0 is the blend itself
+    np.testing.assert_allclose(np.swapaxes(jittered[:, :3, :3], 1, 2) @ jittered[:, :3, :3],
+                               np.broadcast_to(np.eye(3), (2000, 3, 3)), atol=1e-10)
+    t = plain  # blended poses lie on the own -> truth path: centres on the segment
+    offsets = centre(t)[..., 0] - centre(own[None])[0, :, 0]
+    segment = centre(truth[None])[0, :, 0] - centre(own[None])[0, :, 0]
+    fractions = offsets @ segment / (segment @ segment)
+    np.testing.assert_allclose(offsets, fractions[:, None] * segment[None], atol=1e-9)
+    assert 0 <= fractions.min() and fractions.max() <= 0.5 + 1e-12
+    np.testing.assert_allclose(np.asarray(geometry.blend_poses(jnp.asarray(own), jnp.asarray(truth), 0.0)), own,
+                               atol=1e-6)
