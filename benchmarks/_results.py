@@ -1,13 +1,10 @@
 """Shared by the benchmark scripts: write the result JSON atomically and say where."""
 
 import json
-import os
+
+from ep2p_jax.atomic_io import atomic_write_text
 
 
 def write_results(path: str, result: dict) -> None:
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as handle:
-        json.dump(result, handle, indent=2)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(result, indent=2))
     print(f"wrote {path}")

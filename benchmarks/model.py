@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from ep2p_jax.atomic_io import atomic_write_text
+
 CASES = ("tiny", "synthetic_b4", "full_image", "full_image_pad32", "full_points", "full_classifier")
 
 
@@ -175,9 +177,7 @@ def main() -> None:
         with open(path) as f:
             previous = {r["case"]: r for r in json.load(f).get("results", [])}
     previous.update({r["case"]: dict(r, meta=meta) for r in results})
-    with open(path + ".tmp", "w") as f:
-        json.dump({"meta": meta, "results": list(previous.values())}, f, indent=1)
-    os.replace(path + ".tmp", path)  # nothing half-written
+    atomic_write_text(path, json.dumps({"meta": meta, "results": list(previous.values())}, indent=1))
     print(f"wrote {path}")
 
 

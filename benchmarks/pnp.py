@@ -12,7 +12,6 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 import time
 
 import cv2
@@ -21,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ep2p_jax import pnp
+from ep2p_jax.atomic_io import atomic_write_text
 from ep2p_jax.geometry import pose_errors, se3_compose, se3_exp
 from ep2p_jax.pnp_problem import random_problem
 
@@ -169,10 +169,7 @@ def _write_json(payload: dict) -> str:
     out_dir = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, "pnp.json")
-    fd, tmp = tempfile.mkstemp(dir=out_dir, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)  # never a half-written result
+    atomic_write_text(path, json.dumps(payload, indent=2))
     return path
 
 

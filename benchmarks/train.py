@@ -39,7 +39,7 @@ def measure(config_name: str, steps: int) -> dict:
     mesh = train.make_mesh(1)
     model, optimizer, state = train.create_state(config, jax.random.PRNGKey(0))
     state = train.replicate(state, mesh)
-    step_fn = train.compiled_train_step(model, optimizer, config, mesh)
+    step_fn = train.compiled_train_step(config, mesh)
     batches = [train.shard_batch(batching.load_batch(data, *batching.batch_indices(data, 0, s, config.train.batch_size)),
                                  mesh) for s in range(steps + 1)]
     start = time.perf_counter()

@@ -14,6 +14,7 @@ import ml_collections
 import orbax.checkpoint as ocp
 
 from ep2p_jax import config as config_lib
+from ep2p_jax.atomic_io import atomic_write_text
 from ep2p_jax import distributed
 
 
@@ -88,10 +89,7 @@ class MetricsLog:
     def __init__(self, path: str, resume_step: int):
         self.path = path
         kept = [json.dumps(r) + "\n" for r in _read_jsonl(path) if r["step"] <= resume_step]
-        tmp = f"{path}.tmp"
-        with open(tmp, "w", encoding="utf-8") as handle:
-            handle.writelines(kept)
-        os.replace(tmp, path)
+        atomic_write_text(path, "".join(kept))
         self.handle = open(path, "a", encoding="utf-8")
 
     def write(self, record: dict) -> None:

@@ -14,6 +14,8 @@ from typing import Any, Sequence
 
 import ml_collections
 
+from ep2p_jax.atomic_io import atomic_write_text
+
 OVERRIDE_PREFIX = "--config."
 
 
@@ -157,7 +159,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(data.own_positive_steps) >= 0, "data.own_positive_steps", "a step >= 0 (0 = off)")
     for key in ("visibility_hidden", "cross_attention_heads"):
         need(int(config.model.heads[key]) >= 0, f"model.heads.{key}", "an integer >= 0 (0 = off)")
-    pretrained = config.model.image.get("pretrained", "")
+    pretrained = config.model.image.pretrained
     need(isinstance(pretrained, str) and (not pretrained or pretrained.endswith(".npz")), "model.image.pretrained",
          "'' or a .npz written by python -m ep2p_jax.models.pretrained convert (a .pth is converted first)")
     heads_count = int(config.model.heads.cross_attention_heads)
@@ -186,15 +188,13 @@ def to_json(config: ml_collections.ConfigDict) -> str:
 
 def write_config(config: ml_collections.ConfigDict, path: str | os.PathLike) -> None:
     """Write the resolved config as JSON atomically."""
-    path = os.fspath(path)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as handle:
-        handle.write(to_json(config) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, to_json(config) + "\n")
 
 
 def from_json(path: str | os.PathLike) -> ml_collections.ConfigDict:
-    """Read a config written by `write_config` (lists become tuples, as configs use them)."""
+    """Read a config written by `write_config` (lists become tuples, as configs use them). A key
+    the file lacks (a workdir written before the key existed) gets the base config's value, the
+    paper's or "off" (`with_base_keys`), so code reads every base key directly."""
     with open(path, encoding="utf-8") as handle:
         data = json.load(handle)
 
@@ -205,7 +205,21 @@ def from_json(path: str | os.PathLike) -> ml_collections.ConfigDict:
             return tuple(tuples(v) for v in value)
         return value
 
-    return ml_collections.ConfigDict(tuples(data))
+    return with_base_keys(ml_collections.ConfigDict(tuples(data)))
+
+
+def with_base_keys(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """config with every key of `base_config("full")` it lacks added at that value (in place)."""
+    def fill(target: ml_collections.ConfigDict, defaults: ml_collections.ConfigDict) -> None:
+        for key, value in defaults.items():
+            if key not in target:
+                target[key] = ml_collections.ConfigDict(value.to_dict()) if isinstance(
+                    value, ml_collections.ConfigDict) else value
+            elif isinstance(value, ml_collections.ConfigDict) and isinstance(target[key], ml_collections.ConfigDict):
+                fill(target[key], value)
+
+    fill(config, base_config("full"))
+    return config
 
 
 def base_config(model_name: str) -> ml_collections.ConfigDict:

@@ -23,7 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ep2p_jax import config as config_lib
-from ep2p_jax import geometry
+from ep2p_jax import compiled, geometry
+from ep2p_jax.atomic_io import atomic_open
 from ep2p_jax.data import batching, benchmark
 from ep2p_jax.models import ep2p
 from ep2p_jax.models.ep2p import EP2PLoc
@@ -153,9 +154,6 @@ def expected_path(workdir: str, config: ml_collections.ConfigDict, area: str) ->
 # ---------------------------------------------------------------------------- building
 
 
-_ENCODERS: dict = {}
-
-
 def encoder(model_config: ml_collections.ConfigDict, budget: int, use_ipr: bool):
     """Jitted encode(params, points f32[M,3], valid bool[M], pose f32[4,4], K f32[3,3]) ->
     (centred f32[B,3], valid bool[B], point_desc f16[B,D], global_desc f32[G], mean f32[3],
@@ -163,10 +161,12 @@ def encoder(model_config: ml_collections.ConfigDict, budget: int, use_ipr: bool)
     kept colours f16[B, 3] (B = 0 when the model reads no colours))
     for one model config and budget B; cached so each process compiles it once
     per submap size."""
-    key = (config_lib.to_json(model_config), int(budget), bool(use_ipr))
-    if key not in _ENCODERS:
-        _ENCODERS[key] = _make_encoder(EP2PLoc(model_config), int(budget), bool(use_ipr))
-    return _ENCODERS[key]
+    return _compiled_encoder(ml_collections.FrozenConfigDict(model_config), int(budget), bool(use_ipr))
+
+
+@compiled.memoised
+def _compiled_encoder(model_config: ml_collections.FrozenConfigDict, budget: int, use_ipr: bool):
+    return _make_encoder(EP2PLoc(model_config), budget, use_ipr)
 
 
 def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
@@ -190,12 +190,12 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
         return (centred, encoding.point_valid, encoding.point_desc.astype(jnp.float16), encoding.global_desc,
                 mean, num_kept, view_grid.astype(jnp.float16), view_uv.astype(jnp.float32), kept_colours)
 
-    return jax.jit(encode)
+    return jax.jit(compiled.traced("database_encoder", encode))
 
 
 def reads_point_colours(model_config: ml_collections.ConfigDict) -> bool:
     """Whether a model reads its submaps' colours (features or the rendered view)."""
-    return bool(model_config.point.get("colour_features", False) or model_config.point.get("view_image", False))
+    return bool(model_config.point.colour_features or model_config.point.view_image)
 
 
 def _colours_for(config: ml_collections.ConfigDict, pointcloud_path: str, count: int):
@@ -228,8 +228,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         points, valid, centre = batching.fit_submap(raw, config.model.num_points, index)
         colours = batching.fit_colours(_colours_for(config, entry.pointcloud_path, len(raw)), len(raw),
                                        config.model.num_points, index)
-        pose = np.array(entry.pose_cw, np.float64)
-        pose[:3, 3] += pose[:3, :3] @ centre  # the same camera in the host-centred frame
+        pose = geometry.pose_in_frame_f64(entry.pose_cw, centre)  # the same camera in the host-centred frame
         out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32), colours))
         centred, kept, point_desc, global_desc, mean, num_kept, view_grid, view_uv, kept_colours = out
         fields["points"].append(np.where(kept[:, None], centred, 0.0).astype(np.float32))
@@ -262,13 +261,10 @@ _STRINGS = ("areas", "image_paths", "pointcloud_paths")
 
 def save_database(db: Database, path: str) -> None:
     """Write one `.npz` atomically (temp file, then rename)."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "wb") as handle:
+    with atomic_open(path) as handle:
         np.savez(handle, meta=np.array(json.dumps(db.meta, sort_keys=True)),
                  **{name: getattr(db, name) for name in _ARRAYS},
                  **{name: np.array(getattr(db, name), dtype=str) for name in _STRINGS})
-    os.replace(tmp, path)
 
 
 def load_database(path: str, expected: dict | None = None) -> Database:

@@ -39,8 +39,7 @@ def ipr_figure(db, config, plt):
     image, _ = benchmark.load_image(db.image_paths[0], image_hw)  # db.K is already at this size
     raw = benchmark.load_submap(db.pointcloud_paths[0])
     points, valid, centre = batching.fit_submap(raw, config.model.num_points, 0)
-    pose = np.array(db.pose_cw[0], np.float64)
-    pose[:3, 3] += pose[:3, :3] @ centre
+    pose = geometry.pose_in_frame_f64(db.pose_cw[0], centre)
     keep = np.asarray(ipr.ipr_mask(points, pose.astype(np.float32), db.K[0].astype(np.float32), image_hw,
                                    valid=valid))
     world = points.astype(np.float64) + centre

@@ -13,6 +13,7 @@ import os
 import numpy as np
 
 from ep2p_jax import metrics
+from ep2p_jax.atomic_io import atomic_open, atomic_write_text
 
 RESULTS, PER_QUERY, RUN = "results.json", "per_query.csv", "run.json"
 # The paper's EP2P-Loc numbers, shown for reference only (real data; ours may be synthetic).
@@ -26,12 +27,6 @@ VARIANT_LABELS = {"main": "EP2P-Loc (ours)", "no_ipr": "w/o IPR", "epnp_ransac":
                   "registration": "registration (own submap)"}
 
 
-def atomic_write_text(path: str, text: str) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as handle:
-        handle.write(text)
-    os.replace(tmp, path)
 
 
 def write_variant(out_dir: str, results: dict, rows: list[dict], meta: dict) -> None:
@@ -168,11 +163,10 @@ def write_plots(out_dir: str, rows: list[dict], results: dict, db, queries, conf
 
     def save(figure, name):
         path = os.path.join(out_dir, name)
-        tmp = f"{path}.tmp.png"
         figure.tight_layout()
-        figure.savefig(tmp, dpi=100)
+        with atomic_open(path) as handle:
+            figure.savefig(handle, dpi=100, format="png")
         plt.close(figure)
-        os.replace(tmp, path)
         written.append(path)
 
     position = np.array([r["position_err_m"] for r in rows])

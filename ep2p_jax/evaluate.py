@@ -11,6 +11,7 @@ ablations of the paper (tables 2 and 3) in one go.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -20,7 +21,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from ep2p_jax import compile_cache
+from ep2p_jax import compile_cache, compiled
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
 from ep2p_jax import eval_report, geometry, metrics, pose_files
@@ -36,7 +37,7 @@ ABLATIONS = ((("eval.pnp", "epnp_ransac"),), (("eval.ipr", False),), (("eval.reg
 def variant_name(config: ml_collections.ConfigDict) -> str:
     """'main' for the paper's pipeline, else the non-default settings joined by '_'."""
     parts = []
-    if config.eval.get("registration", False):
+    if config.eval.registration:
         parts.append("registration")
     if config.eval.pnp != "learned":
         parts.append(config.eval.pnp)
@@ -69,15 +70,27 @@ def _label_fn(config: ml_collections.ConfigDict, stride: int):
 
 def _local_pose(pose_cw: np.ndarray, centroid: np.ndarray) -> np.ndarray:
     """World T_cw -> T_cw in the frame x - centroid (float64)."""
-    pose = np.array(pose_cw, np.float64)
-    pose[:3, 3] += pose[:3, :3] @ centroid
-    return pose
+    return geometry.pose_in_frame_f64(pose_cw, centroid)
+
+
+@dataclasses.dataclass
+class PointCounts:
+    """Counts over the retrieved points of the queries (sums of `_point_accuracies`)."""
+    patch_correct: int = 0  # points at their labelled class (0 = not in image)
+    points: int = 0  # valid retrieved points
+    pixel_correct: int = 0  # in-image points whose predicted pixel is within 2 px
+    pixel_counted: int = 0  # in-image points
+    always_not_in_image_correct: int = 0  # points the trivial "not in image" classifier gets right
+    best_patch_correct: int = 0  # in-image points whose most likely patch is their true one
+    in_image: int = 0  # valid points truly in the image
+
+    def __add__(self, other: "PointCounts") -> "PointCounts":
+        return PointCounts(*(a + b for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other))))
 
 
 def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndarray, K: np.ndarray,
-                      query_submap: np.ndarray, num_points: int):
-    """(patch correct, counted, pixel correct, counted, class-0 correct, best patch correct, in-image
-    counted) over the retrieved points of one query; query_submap f[N, 3] world (its own submap:
+                      query_submap: np.ndarray, num_points: int) -> PointCounts:
+    """The counts of one query over its retrieved points; query_submap f[N, 3] world (its own submap:
     the labels' occluders). "best patch": the most likely patch (class >= 1) of the points truly
     in the image, what the thresholded patch accuracy hides while it sits at class 0 (chance 1 / P)."""
     retrieved = np.asarray(out.retrieved)
@@ -98,8 +111,10 @@ def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndar
     has_prediction[np.asarray(out.match_index)[matched]] = True
     pixel = metrics.pixel_accuracy(predicted_uv, has_prediction, uv.reshape(-1, 2), (label > 0).reshape(-1))
     in_image = valid.reshape(-1) & (label.reshape(-1) > 0)
-    best = (int(np.sum(in_image & (np.asarray(out.best_patch).reshape(-1) == label.reshape(-1)))), int(in_image.sum()))
-    return patch + pixel + baseline[:1] + best
+    best_correct = int(np.sum(in_image & (np.asarray(out.best_patch).reshape(-1) == label.reshape(-1))))
+    return PointCounts(patch_correct=patch[0], points=patch[1], pixel_correct=pixel[0], pixel_counted=pixel[1],
+                       always_not_in_image_correct=baseline[0], best_patch_correct=best_correct,
+                       in_image=int(in_image.sum()))
 
 
 def view_covers(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config) -> np.ndarray:
@@ -108,8 +123,9 @@ def view_covers(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, co
     return view_coverage(db, poses, Ks, config) >= config.data.positive_min_coverage
 
 
-def view_coverage(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config) -> np.ndarray:
-    """f[Q, S]: share of submap s's points inside query q's view (0 < z < data.visible_distance)."""
+def coverage_samples(db: database_lib.Database) -> tuple[np.ndarray, np.ndarray]:
+    """(f[S, n, 3] up to COVERAGE_SAMPLE_POINTS of each submap's points, in the frame of the centre
+    f64[3] of the database's centroids), the points `view_coverage` projects; drawn once per database."""
     rng = np.random.default_rng(0)
     centre = db.centroid.mean(0)  # one float64 frame near the data keeps float32 exact
     samples = []
@@ -118,16 +134,22 @@ def view_coverage(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, 
         pick = rng.choice(len(kept), min(len(kept), COVERAGE_SAMPLE_POINTS), replace=False) if len(kept) else []
         chosen = kept[pick] if len(kept) else np.full((1, 3), 1e9)  # an empty submap covers nothing
         samples.append(np.resize(chosen, (COVERAGE_SAMPLE_POINTS, 3)) + (db.centroid[s] - centre))
+    return np.stack(samples), centre
+
+
+def view_coverage(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config,
+                  samples: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """f[Q, S]: share of submap s's points inside query q's view (0 < z < data.visible_distance);
+    samples: `coverage_samples(db)` when already drawn."""
+    points, centre = samples if samples is not None else coverage_samples(db)
     local = np.stack([_local_pose(p, centre) for p in poses])
-    samples = np.stack(samples)
     # in chunks of queries: memory chunk x S x points, whatever the number of queries
-    coverage = [np.asarray(batching.view_coverage(samples, local[i:i + COVERAGE_CHUNK], Ks[i:i + COVERAGE_CHUNK],
+    coverage = [np.asarray(batching.view_coverage(points, local[i:i + COVERAGE_CHUNK], Ks[i:i + COVERAGE_CHUNK],
                                                   tuple(config.model.image_hw), config.data.visible_distance))
                 for i in range(0, len(local), COVERAGE_CHUNK)]
     return np.concatenate(coverage)
 
 
-_PAIR_FUNCTIONS: dict = {}
 TOP_K_PATCHES = 5  # the probe's top-5 patch accuracy (and its chance 5 / P)
 
 
@@ -136,15 +158,19 @@ def _pair_functions(config: ml_collections.ConfigDict):
     same model several times): encode(params, pixels) -> ImageEncoding; logits(params, point_desc
     f32[B, D], ImageEncoding, view_grid, view_uv (the database's, used by model.point.view_cross_layers))
     -> f32[B, P + 1]."""
-    key = config_lib.to_json(config.model)
-    if key not in _PAIR_FUNCTIONS:
-        model = EP2PLoc(config.model)
-        stages = localize_lib.make_stages(model, localize_lib.huber_delta_at_test(config))
-        def logits(params, points, image, view_grid, view_uv):
-            return model.apply(params, points, image.patch_desc, image.global_desc, view_grid, view_uv,
-                               method=EP2PLoc.classify_patches)
-        _PAIR_FUNCTIONS[key] = (jax.jit(stages.encode), jax.jit(logits))
-    return _PAIR_FUNCTIONS[key]
+    return _compiled_pair_functions(compiled.config_part(config, ("model", "loss.huber_delta")))
+
+
+@compiled.memoised
+def _compiled_pair_functions(part: ml_collections.FrozenConfigDict):
+    model = EP2PLoc(part.model)
+    stages = localize_lib.make_stages(model, localize_lib.huber_delta_at_test(part))
+
+    def logits(params, points, image, view_grid, view_uv):
+        return model.apply(params, points, image.patch_desc, image.global_desc, view_grid, view_uv,
+                           method=EP2PLoc.classify_patches)
+
+    return jax.jit(stages.encode), jax.jit(logits)
 
 
 def pair_statistics(logits: np.ndarray, label: np.ndarray, valid: np.ndarray, top_k: int = TOP_K_PATCHES) -> dict:
@@ -166,37 +192,33 @@ def pair_statistics(logits: np.ndarray, label: np.ndarray, valid: np.ndarray, to
             "auc": metrics.roc_auc(-p_out, in_image)}
 
 
-def pair_accuracies(config: ml_collections.ConfigDict, params, db: database_lib.Database, queries,
-                    coverage: np.ndarray, label_fn) -> dict:
-    """The patch classifier on held-out pairs as training sees them: every query with the database
-    submap that covers most of its view (skipped when none covers >= data.positive_min_coverage),
-    labels as in training. Retrieval does not enter (the table-4 numbers are over the retrieved
-    submaps, mostly other places); returns run.json's `pair_*` entries (percentages; the
-    visibility AUC is the mean over pairs that have in-image and other points)."""
+def pair_statistics_of_query(config: ml_collections.ConfigDict, params, db: database_lib.Database, best: int,
+                             pixels: np.ndarray, K: np.ndarray, own_submap: np.ndarray, pose_cw: np.ndarray,
+                             label_fn) -> dict:
+    """`pair_statistics` of one query (its image pixels, K, own submap f[N, 3] and true pose)
+    against database submap `best` (the one covering most of its view), labels as in training."""
     encode, logits_fn = _pair_functions(config)
-    image_hw = tuple(config.model.image_hw)
-    totals, aucs, used = {}, [], 0
-    for index, (_, entry) in enumerate(queries):
-        best = int(np.argmax(coverage[index]))
-        if coverage[index, best] < config.data.positive_min_coverage:
-            continue
-        pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
-        logits = np.asarray(logits_fn(params, db.point_desc[best].astype(np.float32), encode(params, pixels),
-                                      db.view_grid[best], db.view_uv[best]))
-        own, own_valid = batching.submap_in_frame(benchmark.load_submap(entry.pointcloud_path), config.model.num_points,
-                                                  0, db.centroid[best])
-        label, _ = jax.device_get(label_fn(db.points[best][None], db.valid[best][None],
-                                           _local_pose(entry.pose_cw, db.centroid[best]).astype(np.float32),
-                                           K.astype(np.float32), own, own_valid))
-        stats = pair_statistics(logits, label[0], db.valid[best])
-        aucs.append(stats.pop("auc"))
-        totals = {k: totals.get(k, 0) + v for k, v in stats.items()}
-        used += 1
-    if not used:
+    logits = np.asarray(logits_fn(params, db.point_desc[best].astype(np.float32), encode(params, pixels),
+                                  db.view_grid[best], db.view_uv[best]))
+    own, own_valid = batching.submap_in_frame(own_submap, config.model.num_points, 0, db.centroid[best])
+    label, _ = jax.device_get(label_fn(db.points[best][None], db.valid[best][None],
+                                       _local_pose(pose_cw, db.centroid[best]).astype(np.float32),
+                                       K.astype(np.float32), own, own_valid))
+    return pair_statistics(logits, label[0], db.valid[best])
+
+
+def pair_accuracies(config: ml_collections.ConfigDict, per_query: list[dict]) -> dict:
+    """run.json's `pair_*` entries (percentages) from the `pair_statistics_of_query` of the held-out
+    queries that a database submap covers (>= data.positive_min_coverage): the patch classifier on
+    pairs as training sees them. Retrieval does not enter (the table-4 numbers are over the
+    retrieved submaps, mostly other places); the visibility AUC is the mean over pairs that have
+    in-image and other points."""
+    if not per_query:
         return {"pair_queries": 0}
-    num_patches = int(np.prod(EP2PLoc(config.model).patch_grid(image_hw)))
-    finite = [a for a in aucs if np.isfinite(a)]
-    return {"pair_queries": used, "pair_patch_accuracy": metrics.ratio(totals["correct"], totals["counted"]),
+    totals = {k: sum(stats[k] for stats in per_query) for k in per_query[0] if k != "auc"}
+    num_patches = int(np.prod(EP2PLoc(config.model).patch_grid(tuple(config.model.image_hw))))
+    finite = [stats["auc"] for stats in per_query if np.isfinite(stats["auc"])]
+    return {"pair_queries": len(per_query), "pair_patch_accuracy": metrics.ratio(totals["correct"], totals["counted"]),
             "pair_patch_accuracy_always_not_in_image": metrics.ratio(totals["always_out"], totals["counted"]),
             "pair_patch_accuracy_in_image": metrics.ratio(totals["top1"], totals["in_image"]),
             f"pair_patch_top{TOP_K_PATCHES}_in_image": metrics.ratio(totals["topk"], totals["in_image"]),
@@ -221,12 +243,11 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     from ep2p_jax.data import areas  # the config's areas or benchmark.json's roles
 
     _check_model_matches_workdir(config, workdir)
-    train_areas, test_areas = areas.resolve_areas(config)
-    with config.unlocked():
-        config.data.train_areas, config.data.test_areas = train_areas, test_areas
+    config = areas.with_resolved_areas(config)
+    test_areas = config.data.test_areas
     if not test_areas:
         raise ValueError("no test areas: set data.test_areas or give the benchmark.json roles")
-    registration = bool(config.eval.get("registration", False))
+    registration = bool(config.eval.registration)
     variant = variant_name(config)
     params, step = localize_lib.restore_params(workdir, config)
     root, split_dir = config.data.root, config.data.split_dir
@@ -247,13 +268,16 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
         target = database_lib.device_arrays(database_lib.subset(candidates, index)) if registration else arrays
         out = jax.device_get(localize(localize_lib.Query(pixels, K), target))
-        return out, K, time.perf_counter() - start
+        return out, pixels, K, time.perf_counter() - start
 
     run(0, queries[0][1])  # compile outside the timed loop (runtime = loading to pose, warm)
-    rows, poses, Ks, distances, reported = [], [], [], [], []
-    counts = np.zeros(7, np.int64)  # as _point_accuracies returns
+    samples = None if registration else coverage_samples(db)
+    rows, coverage, distances, reported, pairs = [], [], [], [], []
+    counts = PointCounts()
+    # one pass: each query's image and own submap are loaded once, for its pose, counts and pair
     for index, (area, entry) in enumerate(tqdm(queries, desc=f"evaluate {variant}", disable=not progress)):
-        out, K, seconds = run(index, entry)
+        out, pixels, K, seconds = run(index, entry)
+        own_submap = benchmark.load_submap(entry.pointcloud_path)
         source = database_lib.subset(candidates, index) if registration else db
         retrieved = [int(i) + (index if registration else 0) for i in out.retrieved]
         pose = localize_lib.world_pose_f64(out.pose_local, source.centroid[int(out.retrieved[0])])
@@ -261,33 +285,36 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         if pose_files.rotation_deviation(pose[:3, :3]) > pose_files.MAX_ROTATION_DEVIATION:
             position_err, rotation_err = float("inf"), 180.0  # a failed solve's matrix is no pose: a failure
         reported.append(pose_files.reported_pose(pose, source.pose_cw[int(out.retrieved[0])]))
-        accuracies = _point_accuracies(out, label_fn, source, entry.pose_cw, K,
-                                       benchmark.load_submap(entry.pointcloud_path), config.model.num_points)
-        counts += accuracies
-        poses.append(entry.pose_cw)
-        Ks.append(K)
-        distances.append(np.asarray(out.global_dist))
+        accuracies = _point_accuracies(out, label_fn, source, entry.pose_cw, K, own_submap, config.model.num_points)
+        counts = counts + accuracies
+        if not registration:
+            coverage.append(view_coverage(db, entry.pose_cw[None], K[None], config, samples)[0])
+            best = int(np.argmax(coverage[-1]))
+            if coverage[-1][best] >= config.data.positive_min_coverage:
+                pairs.append(pair_statistics_of_query(config, params, db, best, pixels, K, own_submap, entry.pose_cw,
+                                                      label_fn))
+            distances.append(np.asarray(out.global_dist))
         rows.append({"area": area, "image": os.path.relpath(entry.image_path, root), "position_err_m": position_err,
                      "rotation_err_deg": rotation_err, "success": bool(out.success),
                      "num_correspondences": int(out.num_correspondences), "inliers": int(out.inliers),
                      "cost": float(out.cost), "runtime_s": seconds, "retrieved": " ".join(map(str, retrieved)),
-                     "patch_accuracy": metrics.ratio(*accuracies[:2]), "pixel_accuracy": metrics.ratio(*accuracies[2:4]),
+                     "patch_accuracy": metrics.ratio(accuracies.patch_correct, accuracies.points),
+                     "pixel_accuracy": metrics.ratio(accuracies.pixel_correct, accuracies.pixel_counted),
                      "pose_cw": " ".join(f"{v:.9g}" for v in pose.reshape(-1))})
     if registration:  # no retrieval happens: the recall@k of the database is not measured here
         recall_at_k = {str(k): None for k in metrics.GLOBAL_RECALL_KS}
     else:
-        coverage = view_coverage(db, np.stack(poses), np.stack(Ks), config)
-        covers = coverage >= config.data.positive_min_coverage
+        covers = np.stack(coverage) >= config.data.positive_min_coverage
         ranking = np.argsort(np.stack(distances), axis=1, kind="stable")
         recall_at_k = metrics.global_recall_at_k(ranking, covers)
         for row, q_rank, q_covers in zip(rows, ranking, covers):
             row["top1_covers"] = bool(q_covers[q_rank[0]])
     results = summarise(rows, test_areas, counts, candidates, recall_at_k)
-    pairs = {} if registration else pair_accuracies(config, params, db, queries, coverage, label_fn)
+    pairs = {} if registration else pair_accuracies(config, pairs)
     out_dir = output_dir(workdir, variant)
     meta = {"variant": variant, "checkpoint_step": step,
-            "patch_accuracy_always_not_in_image": metrics.ratio(counts[4], counts[1]),
-            "patch_accuracy_in_image": metrics.ratio(counts[5], counts[6]),
+            "patch_accuracy_always_not_in_image": metrics.ratio(counts.always_not_in_image_correct, counts.points),
+            "patch_accuracy_in_image": metrics.ratio(counts.best_patch_correct, counts.in_image),
             "patch_chance_in_image": 100.0 / int(np.prod(model.patch_grid(image_hw))),
             **pairs, "workdir": os.path.abspath(workdir),
             "eval": config.eval.to_dict(), "database_submaps": db.size, "benchmark_root": os.path.abspath(root)}
@@ -300,7 +327,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     return results
 
 
-def summarise(rows: list[dict], areas, counts: np.ndarray, candidates: database_lib.Database,
+def summarise(rows: list[dict], areas, counts: PointCounts, candidates: database_lib.Database,
               recall_at_k: dict) -> dict:
     """results.json: exactly the keys of docs/design.md section 8."""
     position = np.array([r["position_err_m"] for r in rows])
@@ -316,8 +343,8 @@ def summarise(rows: list[dict], areas, counts: np.ndarray, candidates: database_
         "position_err_m": metrics.summary(position),
         "rotation_err_deg": metrics.summary(rotation),
         "global_recall_at_k": recall_at_k,
-        "patch_accuracy": metrics.ratio(*counts[:2]),
-        "pixel_accuracy": metrics.ratio(*counts[2:4]),
+        "patch_accuracy": metrics.ratio(counts.patch_correct, counts.points),
+        "pixel_accuracy": metrics.ratio(counts.pixel_correct, counts.pixel_counted),
         "inliers_mean": float(np.mean([r["inliers"] for r in rows])),
         "points_mean": float(candidates.valid.sum(1).mean()),
         "runtime_s": {"mean": float(runtime.mean()), "median": float(np.median(runtime))},

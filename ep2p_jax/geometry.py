@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Below this squared angle the Taylor series are used: exact to float64 round-off there and,
 # being polynomials, smooth to every order at 0 (implicit differentiation of the PnP needs
@@ -183,6 +184,14 @@ def pose_in_frame(pose_cw: jax.Array, origin: jax.Array) -> jax.Array:
     """T_cw f[4, 4] of a camera in the frame x' = x - origin (origin f[3] in the pose's frame)."""
     pose_cw = jnp.asarray(pose_cw)
     return pose_cw.at[:3, 3].add(pose_cw[:3, :3] @ jnp.asarray(origin, pose_cw.dtype))
+
+
+def pose_in_frame_f64(pose_cw: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """`pose_in_frame` on the host in float64 (world coordinates of tens of metres or more keep
+    their precision): f64[4, 4]. The inverse, back to the original frame, is origin -> -origin."""
+    pose = np.array(pose_cw, np.float64)
+    pose[:3, 3] += pose[:3, :3] @ np.asarray(origin, np.float64)
+    return pose
 
 
 def project(points: jax.Array, pose: jax.Array, K: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -22,7 +22,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from ep2p_jax import compile_cache
+from ep2p_jax import compile_cache, compiled
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
 from ep2p_jax import geometry, metrics, pnp, pose_files, pose_search
@@ -110,9 +110,7 @@ def to_world(pose_local: jax.Array, db: database_lib.DatabaseArrays, anchor: jax
 
 def world_pose_f64(pose_local: np.ndarray, centroid: np.ndarray) -> np.ndarray:
     """Host float64 version of `to_world` for the evaluation: f[4, 4], centroid f64[3]."""
-    pose = np.array(pose_local, np.float64)
-    pose[:3, 3] -= pose[:3, :3] @ np.asarray(centroid, np.float64)
-    return pose
+    return geometry.pose_in_frame_f64(pose_local, -np.asarray(centroid, np.float64))
 
 
 def reprojection_inliers(pose_local, x2d, x3d, valid, K) -> jax.Array:
@@ -315,12 +313,10 @@ def make_stages(model: EP2PLoc, huber_delta: float) -> Stages:
     return Stages(encode, classify, match, solve)
 
 
-def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, counter: list,
-               match_by: str = "in_image") -> Callable:
+def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, match_by: str = "in_image") -> Callable:
     stages = make_stages(model, huber_delta)
 
     def core(params, query: Query, db: database_lib.DatabaseArrays) -> LocalizeOutput:
-        counter[0] += 1  # Python side effect: runs once per trace (the compile-once guard)
         image = stages.encode(params, query.pixels)
         retrieved, global_dist = retrieve(image.global_desc, db, top_k)
         points, valid, point_desc = gather_retrieved(db, retrieved)
@@ -350,7 +346,7 @@ def _make_core(model: EP2PLoc, top_k: int, solver: str, huber_delta: float, coun
             patch_class=patch_class.reshape(k, budget), match_index=match_index, x2d=x2d, x3d=x3d, w2d=w2d,
             match_valid=match_valid, best_patch=best_patch.reshape(k, budget), class_log_prob=log_prob)
 
-    return jax.jit(core)
+    return jax.jit(compiled.traced(CORE_TRACES, core))
 
 
 def huber_delta_at_test(config: ml_collections.ConfigDict) -> float:
@@ -358,31 +354,33 @@ def huber_delta_at_test(config: ml_collections.ConfigDict) -> float:
     return float(config.loss.huber_delta if config.loss.huber_delta > 0 else TEST_HUBER_DELTA)
 
 
-_CORES: dict = {}
-_RECLASSIFIERS: dict = {}
+# What the localizer's core and the render-and-compare reclassifier read of a config (their cache keys)
+CORE_CONFIG = ("model", "eval.top_k", "eval.match_by", "loss.huber_delta")
+CORE_TRACES = "localize_core"  # compiled.trace_count name of every localize core
 
 
 def _reclassifier(config: ml_collections.ConfigDict) -> Callable:
-    key = config_lib.to_json(config.model)
-    if key not in _RECLASSIFIERS:
-        if not database_lib.reads_point_colours(config.model):
-            raise ValueError("eval.refine_rounds needs a model that reads its submaps from a camera "
-                             "(model.point.view_image / view_prior / view_features with colours)")
-        _RECLASSIFIERS[key] = make_reclassify(EP2PLoc(config.model))
-    return _RECLASSIFIERS[key]
+    if not database_lib.reads_point_colours(config.model):
+        raise ValueError("eval.refine_rounds needs a model that reads its submaps from a camera "
+                         "(model.point.view_image / view_prior / view_features with colours)")
+    return _compiled_reclassifier(compiled.config_part(config, ("model",)))
 
 
-def _core(config: ml_collections.ConfigDict, solver: str):
+@compiled.memoised
+def _compiled_reclassifier(part: ml_collections.FrozenConfigDict) -> Callable:
+    return make_reclassify(EP2PLoc(part.model))
+
+
+def _core(config: ml_collections.ConfigDict, solver: str) -> Callable:
     """The jitted core for a model config and settings, built once per process (tests and the
-    evaluation share it); returns (core, trace counter)."""
-    huber = huber_delta_at_test(config)
-    match_by = str(config.eval.match_by)
-    key = (config_lib.to_json(config.model), int(config.eval.top_k), solver, huber, match_by)
-    if key not in _CORES:
-        counter = [0]
-        _CORES[key] = (_make_core(EP2PLoc(config.model), int(config.eval.top_k), solver, huber, counter, match_by),
-                       counter)
-    return _CORES[key]
+    evaluation share it; `compiled`)."""
+    return _compiled_core(compiled.config_part(config, CORE_CONFIG), solver)
+
+
+@compiled.memoised
+def _compiled_core(part: ml_collections.FrozenConfigDict, solver: str) -> Callable:
+    return _make_core(EP2PLoc(part.model), int(part.eval.top_k), solver, huber_delta_at_test(part),
+                      str(part.eval.match_by))
 
 
 def _check_inputs(config: ml_collections.ConfigDict, query: Query, db: database_lib.DatabaseArrays) -> None:
@@ -408,12 +406,12 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
 
     solver: 'learned' | 'epnp_ransac' (default config.eval.pnp). The learned solver runs fully
     inside jit; epnp_ransac runs the jitted stages, then OpenCV on the host (outputs NumPy).
-    `localize.num_traces()` counts compilations of the shared core (tests guard it).
+    `localize.num_traces()` counts traces of the localize cores (compiled.trace_count; tests guard it).
     """
     solver = solver or config.eval.pnp
     if solver not in SOLVERS:
         raise ValueError(f"eval.pnp must be one of {SOLVERS}, got {solver!r}")
-    core, counter = _core(config, solver)
+    core = _core(config, solver)
 
     def localize(query: Query, db: database_lib.DatabaseArrays) -> LocalizeOutput:
         _check_inputs(config, query, db)
@@ -439,7 +437,7 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
                             pose_local=pose_local.astype(np.float32), inliers=np.int32(inliers),
                             success=np.bool_(np.all(np.isfinite(pose_local)) and inliers >= MIN_SUCCESS_INLIERS))
 
-    localize.num_traces = lambda: counter[0]
+    localize.num_traces = lambda: compiled.trace_count(CORE_TRACES)
     localize.solver = solver
     return localize
 

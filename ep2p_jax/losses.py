@@ -344,8 +344,9 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     item_rngs: keys[B], one per item.
     With `axis_name`, negatives are gathered from every device along that axis.
     kl_state: (ema f[], step i32[]) of `kl_normaliser` when `config.loss.kl_norm_momentum` > 0
-    (the trainer's state); the KL term is then divided by its divisor (metrics "kl" stays raw;
-    metrics "kl_norm_ema" is the updated ema to carry).
+    (the trainer's state); the KL term is then divided by its divisor (metrics "kl" stays raw).
+    Returns (loss, (metrics, new_ema)): new_ema f[] is the loss's own state to carry (the updated
+    average; the given one, or 0 without kl_state, when the normaliser is off), never a metric.
     """
     # Items go through lax.map, not vmap: the per-item program is then the same whatever the
     # local batch size, so N devices reproduce the 1-device numbers bit for bit instead of
@@ -388,10 +389,12 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
         # bias correction counts the steps since the KL term started (loss.kl_start_step): the
         # average starts at 0 then, not at step 0
         ema, norm_step = kl_state[0], jnp.maximum(kl_state[1] - max(int(weights.kl_start_step), 0), 0)
-        metrics["kl_norm_ema"], metrics["kl_norm"] = kl_normaliser(
+        new_ema, metrics["kl_norm"] = kl_normaliser(
             ema, norm_step, cost_sum / jnp.maximum(used, 1e-6), weights.kl_norm_momentum, has_cost=used > 0)
         kl_term = kl_term / metrics["kl_norm"]
+    else:
+        new_ema = jnp.zeros((), jnp.float32) if kl_state is None else kl_state[0]
     loss = (weights.global_weight * global_term + weights.patch_weight * metrics["patch"]
             + weights.pixel_weight * metrics["pixel"] + weights.kl_weight * kl_term)
     metrics["loss"] = loss
-    return loss, metrics
+    return loss, (metrics, new_ema)

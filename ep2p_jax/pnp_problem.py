@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from ep2p_jax import small_linalg
-from ep2p_jax.geometry import make_pose, so3_exp
+from ep2p_jax.geometry import make_pose, pose_in_frame, so3_exp
 
 # Points project with depth max(|z|, z_min): a point behind the camera becomes an ordinary
 # (bounded) outlier instead of an astronomically expensive one (a clamp to +z_min gives
@@ -98,14 +98,13 @@ def centred_pose(name: str, pose, centre, dtype) -> tuple[jax.Array, jax.Array]:
     pose = jnp.asarray(pose)
     if pose.shape != (4, 4):
         raise ValueError(f"{name} must have shape [4, 4] (T_cw), got {pose.shape}")
-    pose = pose.astype(dtype)
-    rot = pose[:3, :3]
-    return rot, pose[:3, 3] + rot @ centre
+    pose = pose_in_frame(pose.astype(dtype), centre)
+    return pose[:3, :3], pose[:3, 3]
 
 
 def world_pose(rot, trans, centre) -> jax.Array:
     """Inverse of `centred_pose`: f[4, 4]."""
-    return make_pose(rot, trans - rot @ centre)
+    return pose_in_frame(make_pose(rot, trans), -centre)
 
 
 def retract(rot, trans, tangent) -> tuple[jax.Array, jax.Array]:

@@ -29,11 +29,12 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
-from ep2p_jax import compile_cache
+from ep2p_jax import compile_cache, compiled
 from ep2p_jax import distributed
+from ep2p_jax.atomic_io import atomic_open
 from ep2p_jax.checkpoints import (CheckpointMismatchError, MetricsLog, WorkdirBusyError, checkpoint_manager,  # noqa: F401
                                   config_difference, read_metrics, restore_latest, workdir_lock)
-from ep2p_jax.data.areas import ensure_benchmark, resolve_areas  # noqa: F401 (part of train's API)
+from ep2p_jax.data.areas import ensure_benchmark, resolve_areas, with_resolved_areas  # noqa: F401 (part of train's API)
 from ep2p_jax.train_state import create_state, learning_rate_schedule, make_optimizer  # noqa: F401
 from ep2p_jax import config as config_lib
 from ep2p_jax import losses
@@ -41,9 +42,6 @@ from ep2p_jax.data import batching
 from ep2p_jax.models.ep2p import EP2PLoc
 
 AXIS = "data"
-# Compiled functions shared by every run in a process with the same model/loss/step settings
-# (tests and sweeps train several times; XLA compilation dominates on CPU).
-_COMPILED: dict = {}
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -124,12 +122,10 @@ def make_train_step(model: EP2PLoc, optimizer: optax.GradientTransformation, con
         item_rngs = jax.vmap(lambda i: jax.random.fold_in(rng, i))(first + jnp.arange(local_batch))
 
         def loss_fn(params):
-            loss, metrics = losses.total_loss(params, model, batch.image, batch.K, batch.area, positives,
-                                              item_rngs, config, axis_name=AXIS,
-                                              kl_state=(state["kl_norm_ema"], state["step"]))
-            return loss, metrics
+            return losses.total_loss(params, model, batch.image, batch.K, batch.area, positives, item_rngs, config,
+                                     axis_name=AXIS, kl_state=(state["kl_norm_ema"], state["step"]))
 
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+        (_, (metrics, new_kl_norm_ema)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
         # The update runs on one flat vector, not leaf by leaf: the elementwise work over a few
         # hundred parameter arrays (mean over devices, sanitising, clipping, Adam, the finite
         # check) compiled to thousands of tiny kernels and tripled the step's compile time.
@@ -154,8 +150,11 @@ def make_train_step(model: EP2PLoc, optimizer: optax.GradientTransformation, con
         metrics["param_norm"] = safe_global_norm(new_params)
         params = unravel(new_params)
         metrics["learning_rate"] = schedule(state["step"])
-        # the KL normaliser's average advances only with an applied update, like the parameters
-        kl_norm_ema = jnp.where(finite, metrics.get("kl_norm_ema", state["kl_norm_ema"]), state["kl_norm_ema"])
+        # the KL normaliser's average (the loss's own state, computed from global-batch means, so
+        # the same on every device) advances only with an applied update, like the parameters
+        kl_norm_ema = jnp.where(finite, new_kl_norm_ema, state["kl_norm_ema"])
+        if config.loss.kl_norm_momentum > 0:
+            metrics["kl_norm_ema"] = new_kl_norm_ema  # logged, as before
         return {"step": state["step"] + 1, "params": params, "opt_state": opt_state, "kl_norm_ema": kl_norm_ema}, metrics
 
     return train_step
@@ -172,20 +171,22 @@ def _module_slices(grads) -> dict[str, tuple[int, int]]:
     return slices
 
 
-def step_cache_key(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> tuple:
-    """What a compiled train step depends on: model, loss, optimizer and label settings, devices."""
-    train = config.train
-    return ("step", config_lib.to_json(config.model), config_lib.to_json(config.loss), train.batch_size,
-            train.learning_rate, tuple(train.lr_decay_steps), train.warmup_steps, train.pnp_max_steps, train.grad_clip_norm,
-            config.data.label_depth_tolerance, tuple(d.id for d in mesh.devices.flat))
+# What the train step reads of a config (its cache key and the only config it is given: a field
+# outside this raises at trace time instead of silently reusing a stale step).
+STEP_CONFIG = ("model", "loss", "train.batch_size", "train.learning_rate", "train.lr_decay_steps",
+               "train.warmup_steps", "train.pnp_max_steps", "train.grad_clip_norm", "data.label_depth_tolerance")
 
 
-def compiled_train_step(model, optimizer, config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh):
-    """The jitted train step for this config and mesh, built once per process."""
-    key = step_cache_key(config, mesh)
-    if key not in _COMPILED:
-        _COMPILED[key] = compile_train_step(make_train_step(model, optimizer, config), mesh)
-    return _COMPILED[key]
+def compiled_train_step(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh):
+    """The jitted train step for this config and mesh, built once per process (`compiled`)."""
+    return _compiled_train_step(compiled.config_part(config, STEP_CONFIG), mesh)
+
+
+@compiled.memoised
+def _compiled_train_step(step_config: ml_collections.FrozenConfigDict, mesh: jax.sharding.Mesh):
+    model = EP2PLoc(step_config.model)
+    step = make_train_step(model, make_optimizer(step_config), step_config)
+    return compile_train_step(compiled.traced("train_step", step), mesh)
 
 
 def compile_train_step(train_step, mesh: jax.sharding.Mesh):
@@ -259,10 +260,9 @@ def plot_loss_curves(workdir: str) -> str | None:
     ax.legend(fontsize=8)
     figure.tight_layout()
     path = os.path.join(workdir, "loss_curves.png")
-    tmp = path + ".tmp.png"
-    figure.savefig(tmp, dpi=100)
+    with atomic_open(path) as handle:
+        figure.savefig(handle, dpi=100, format="png")
     plt.close(figure)
-    os.replace(tmp, path)
     return path
 
 
@@ -270,6 +270,9 @@ def plot_loss_curves(workdir: str) -> str | None:
 
 
 MAX_SKIPPED_IN_A_ROW = 5  # non-finite gradients tolerated (update skipped) before stopping
+
+
+MAX_PENDING_STEPS = 50  # metrics of at most this many steps wait on the device between host checks
 
 
 def _check_finite(metrics: dict, step: int, skipped_in_a_row: int = 0) -> None:
@@ -317,9 +320,8 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
     distributed.barrier("benchmark")
     if not primary:
         ensure_benchmark(config)  # it is there (or, without a shared disk, generated identically)
-    train_areas, test_areas = resolve_areas(config)
-    with config.unlocked():
-        config.data.train_areas, config.data.test_areas = train_areas, test_areas
+    config = with_resolved_areas(config)
+    train_areas = config.data.train_areas
 
     # -- mesh and input
     mesh = make_mesh(config.train.num_devices)
@@ -352,7 +354,7 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
     if primary:
         config_lib.write_config(config, config_path)  # only now: a refused resume leaves the workdir as it was
     state = replicate(state, mesh)
-    train_step = compiled_train_step(model, optimizer, config, mesh)
+    train_step = compiled_train_step(config, mesh)
     step_rng = jax.random.fold_in(root_rng, 1)
 
     # -- loop
@@ -360,18 +362,26 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
     log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), start_step) if primary else None
     bar = tqdm(total=num_steps, initial=start_step, desc="train", disable=not (progress and primary),
                dynamic_ncols=True)
-    last, step, skipped_in_a_row, lost = {}, start_step, 0, False
+    last, step, skipped_in_a_row, lost, pending = {}, start_step, 0, False, []
     window_start, window_steps = time.perf_counter(), 0
     try:
         for step, host_batch in batching.iterate_batches(data, config.seed, config.train.batch_size, start_step,
                                                          num_steps, config.data.prefetch):
-            state, metrics = train_step(state, shard_batch(host_batch, mesh), jax.random.fold_in(step_rng, step))
-            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            skipped_in_a_row = skipped_in_a_row + 1 if metrics["skipped"] else 0
-            _check_finite(metrics, step, skipped_in_a_row)
+            state, device_metrics = train_step(state, shard_batch(host_batch, mesh), jax.random.fold_in(step_rng, step))
+            pending.append((step, device_metrics))
             window_steps += 1
             done = step + 1
-            if done % config.train.log_every == 0 or done == num_steps:
+            logs = done % config.train.log_every == 0 or done == num_steps
+            saves = done % config.train.checkpoint_every == 0 or done == num_steps
+            if logs or saves or len(pending) >= MAX_PENDING_STEPS:
+                # metrics reach the host only here (the steps in between run ahead); every pending
+                # step is checked in order before anything is logged or saved
+                for pending_step, values in jax.device_get(pending):
+                    metrics = {k: float(v) for k, v in values.items()}
+                    skipped_in_a_row = skipped_in_a_row + 1 if metrics["skipped"] else 0
+                    _check_finite(metrics, pending_step, skipped_in_a_row)
+                pending = []
+            if logs:
                 steps_per_s = window_steps / max(time.perf_counter() - window_start, 1e-9)
                 last = {"step": done, **metrics, "steps_per_s": steps_per_s}
                 if log:
@@ -380,7 +390,7 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
                 bar.set_postfix(loss=f"{metrics['loss']:.3f}", acc=f"{metrics['patch_accuracy']:.2f}",
                                 steps_s=f"{steps_per_s:.2f}")
             bar.update(1)
-            if done % config.train.checkpoint_every == 0 or done == num_steps:
+            if saves:
                 manager.save(done, args=ocp.args.StandardSave(state))
             if distributed.any_process(_TERMINATE.is_set()):  # processes stop at the same step
                 raise _Terminated("SIGTERM")
@@ -465,7 +475,7 @@ def main(argv: list[str] | None = None) -> int:
     if not distributed.is_primary():
         return 0
     print(json.dumps({"workdir": workdir, **last}, indent=2))
-    if config.eval.get("after_training", False):  # the main job: database, evaluation, results table
+    if config.eval.after_training:  # the main job: database, evaluation, results table
         if distributed.is_multiprocess():
             print(f"note: evaluation runs in one process: python -m ep2p_jax.evaluate {args.config} --workdir "
                   f"{workdir}", file=sys.stderr)

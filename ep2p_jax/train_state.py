@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import jax
@@ -12,12 +11,13 @@ import ml_collections
 import optax
 from jax.flatten_util import ravel_pytree
 
-from ep2p_jax import config as config_lib
+from ep2p_jax import compiled
 from ep2p_jax.models import pretrained as pretrained_lib
 from ep2p_jax.models.ep2p import EP2PLoc
 
-# jitted initialisers by (model, optimizer) settings: tests and sweeps create states many times
-_COMPILED: dict = {}
+# What the state's initialiser reads (its cache key; where pretrained weights come from does not
+# change the init program): tests and sweeps create states many times
+INIT_CONFIG = ("model", "train.learning_rate", "train.lr_decay_steps", "train.warmup_steps")
 
 
 def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
@@ -46,28 +46,30 @@ def create_state(config: ml_collections.ConfigDict, rng: jax.Array, pretrained: 
     """
     model = EP2PLoc(config.model)
     optimizer = make_optimizer(config)
-    model_json = json.loads(config_lib.to_json(config.model))
-    model_json["image"].pop("pretrained", None)  # where the weights come from does not change the init program
-    key = ("init", json.dumps(model_json, sort_keys=True), config.train.learning_rate,
-           tuple(config.train.lr_decay_steps), config.train.warmup_steps, config.train.grad_clip_norm)
-    if key not in _COMPILED:
-        def init(rng):
-            params = model.init_params(rng)
-            return {"step": jnp.zeros((), jnp.int32), "params": params,
-                    "opt_state": optimizer.init(ravel_pytree(params)[0]),
-                    "kl_norm_ema": jnp.zeros((), jnp.float32)}  # losses.kl_normaliser
-        _COMPILED[key] = jax.jit(init)
-    state = _COMPILED[key](rng)
+    state = _compiled_init(compiled.config_part(config, INIT_CONFIG, drop=("model.image.pretrained",)))(rng)
     if pretrained:
         state = {**state, "params": load_pretrained(config, state["params"])}
     return model, optimizer, state
+
+
+@compiled.memoised
+def _compiled_init(init_config: ml_collections.FrozenConfigDict):
+    model, optimizer = EP2PLoc(init_config.model), make_optimizer(init_config)
+
+    def init(rng):
+        params = model.init_params(rng)
+        return {"step": jnp.zeros((), jnp.int32), "params": params,
+                "opt_state": optimizer.init(ravel_pytree(params)[0]),
+                "kl_norm_ema": jnp.zeros((), jnp.float32)}  # losses.kl_normaliser
+
+    return jax.jit(compiled.traced("init_state", init))
 
 
 def load_pretrained(config: ml_collections.ConfigDict, params: dict) -> dict:
     """params of EP2PLoc with the image encoder from model.image.pretrained (a .npz of
     `python -m ep2p_jax.models.pretrained convert`); unchanged when the key is empty. Our additions
     that Swin has not keep their initial values and are listed on stderr."""
-    path = config.model.image.get("pretrained", "")
+    path = config.model.image.pretrained
     if not path:
         return params
     image = config.model.image

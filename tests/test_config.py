@@ -75,9 +75,13 @@ def test_validate_names_the_bad_key(override, key):
         config_lib.validate(config)
 
 
-def test_validate_accepts_every_shipped_config():
+def test_validate_accepts_every_shipped_config_and_rejects_it_broken():
     for name in ("tiny", "synthetic", "fold1", "fold2", "fold3", "kitti"):
-        config_lib.validate(load(name))
+        config = load(name)
+        config_lib.validate(config)  # raises on a bad value
+        config.train.batch_size = 0
+        with pytest.raises(ValueError, match="train.batch_size"):
+            config_lib.validate(config)
 
 
 def test_train_command_reports_a_bad_value_in_one_line_before_anything(tmp_path, capsys):

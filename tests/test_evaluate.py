@@ -140,9 +140,13 @@ def test_point_accuracies_hand_checkable_case():
     # patch: right for 1, 3 and 0 (behind) of the first, 0 (outside) of the second -> 4 of 6 (the
     # occluded point predicted 4 counts wrong); class 0 right: 3 of 6; pixel: point 0 projects to
     # (5.5, 5.5), matched there: 1 of 3; best patch: 1 and 2 right, 3 (predicted 4) wrong -> 2 of 3
-    assert tuple(counts) == (4, 6, 1, 3, 3, 2, 3)
+    assert counts == evaluate.PointCounts(patch_correct=4, points=6, pixel_correct=1, pixel_counted=3,
+                                          always_not_in_image_correct=3, best_patch_correct=2, in_image=3)
     without_occluder = evaluate._point_accuracies(out, fn, db, np.eye(4), K, np.array([[0.0, 0.0, -5.0]]), 4)
-    assert tuple(without_occluder) == (5, 6, 1, 4, 2, 3, 4)  # the hidden point counts as in the image
+    # the hidden point counts as in the image
+    assert without_occluder == evaluate.PointCounts(patch_correct=5, points=6, pixel_correct=1, pixel_counted=4,
+                                                    always_not_in_image_correct=2, best_patch_correct=3, in_image=4)
+    assert counts + without_occluder == evaluate.PointCounts(9, 12, 2, 7, 5, 5, 7)
 
 
 def test_pair_accuracies_use_the_best_covering_submap_of_each_query(evaluated, tiny_benchmark):

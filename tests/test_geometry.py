@@ -173,3 +173,19 @@ def test_blend_poses_follows_scipy_slerp_and_the_centres_segment():
                 np.testing.assert_allclose(blended[:3, :3], camera_to_world.T, atol=1e-10)
                 centre = lambda p: -p[:3, :3].T @ p[:3, 3]  # noqa: E731
                 np.testing.assert_allclose(centre(blended), (1 - t) * centre(a) + t * centre(b), atol=1e-10)
+
+
+def test_pose_in_frame_f64_sees_the_shifted_points_where_the_pose_saw_the_world_ones():
+    """geometry.pose_in_frame_f64 (host float64): T' (x - o) = T x for world points x, at
+    coordinates of a few kilometres (float64 exact), and -o takes it back."""
+    rng = np.random.default_rng(11)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    pose[:3, 3] = rng.normal(size=3) * 3000.0
+    origin = rng.normal(size=3) * 3000.0
+    points = origin + rng.normal(size=(20, 3)) * 10.0
+    shifted = geometry.pose_in_frame_f64(pose, origin)
+    camera = points @ pose[:3, :3].T + pose[:3, 3]
+    np.testing.assert_allclose((points - origin) @ shifted[:3, :3].T + shifted[:3, 3], camera, atol=1e-8)
+    np.testing.assert_allclose(geometry.pose_in_frame_f64(shifted, -origin), pose, atol=1e-9)
+    assert shifted.dtype == np.float64 and np.array_equal(shifted[3], [0, 0, 0, 1])

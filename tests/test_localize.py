@@ -11,6 +11,7 @@ import pytest
 
 from ep2p_jax import database, geometry, localize, metrics, pose_files
 from ep2p_jax.data import benchmark
+from ep2p_jax.models.ep2p import EP2PLoc
 from _eval_helpers import copy_workdir, trained_model
 
 
@@ -114,7 +115,10 @@ def test_localize_compiles_once_and_returns_consistent_outputs(setup, localize_f
         assert int(out.num_correspondences) == int(out.match_valid.sum())
         assert 0 <= int(out.inliers) <= int(out.num_correspondences)
         assert not bool(out.success) or int(out.inliers) >= localize.MIN_SUCCESS_INLIERS  # success = enough inliers
-        assert np.all(out.patch_class[~db.valid[out.retrieved]] >= 0)
+        # classes lie in [0, P]; padding points (invalid) never become correspondences
+        num_patches = int(np.prod(EP2PLoc(config.model).patch_grid(tuple(config.model.image_hw))))
+        assert out.patch_class.min() >= 0 and out.patch_class.max() <= num_patches
+        assert np.all(db.valid[out.retrieved].reshape(-1)[out.match_index[out.match_valid]])
         matched = out.x2d[out.match_valid]
         assert np.all((matched >= 0) & (matched <= 63)) and np.all(out.w2d[out.match_valid] > 0)
         assert np.all(out.patch_class.reshape(-1)[out.match_index[out.match_valid]] > 0)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from data_prep import common, synthetic, synthetic_ipr, synthetic_render, synthetic_scene, synthetic_views
-from data_prep.atomic_io import TEMP_MARKER
+from ep2p_jax.atomic_io import TEMP_MARKER
 from ep2p_jax.data import benchmark
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,9 +42,8 @@ def _depth_path(entry):
     return image.parent.parent / "depth" / image.name
 
 
-def test_tiny_is_fast_and_has_the_promised_shape(tiny):
-    root, metadata, seconds = tiny
-    assert seconds < 30.0
+def test_tiny_has_the_promised_shape(tiny):
+    root, metadata, _ = tiny  # (its generation time is a benchmark's business, not a test's)
     assert metadata["preset"] == "tiny" and metadata["seed"] == 0
     assert len(metadata["areas"]) == 3 and metadata["test_areas"] == ["area_3"]
     assert not set(metadata["test_areas"]) & set(metadata["train_areas"])

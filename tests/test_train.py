@@ -1,5 +1,5 @@
 """Training on the tiny config: one step end to end, data parallelism, checkpoints and resume,
-determinism, and no recompiles. Compiled steps are shared across tests (train._COMPILED)."""
+determinism, and no recompiles. Compiled steps are shared across tests (ep2p_jax.compiled)."""
 
 import json
 import os
@@ -14,7 +14,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from ep2p_jax import config as config_lib, train
+from ep2p_jax import compiled, config as config_lib, train
 from conftest import REPO, tiny_config
 
 TERMS = ("loss", "global", "patch", "pixel", "kl")
@@ -69,12 +69,35 @@ def test_determinism_and_resume_from_checkpoint(reference_run, tiny_benchmark, t
         np.testing.assert_allclose(resumed[step], reference[step], rtol=1e-6)
 
 
-def test_train_step_traces_once(tiny_benchmark, reference_run):
+def test_train_step_traces_once(tiny_benchmark, reference_run, tmp_path):
+    """Another run of the reference config (another workdir, step count and logging) reuses the
+    compiled step: no new trace (compiled.trace_count), the same function object."""
     config = tiny_config(tiny_benchmark, 6)
     mesh = train.make_mesh(1)
-    key = train.step_cache_key(config, mesh)
-    compiled = train._COMPILED[key]
-    assert compiled._cache_size() == 1  # one executable after 6 steps of the reference run
+    step_fn = train.compiled_train_step(config, mesh)
+    before = compiled.trace_count("train_step")
+    assert before >= 1
+    again = tiny_config(tiny_benchmark, 2)
+    again.train.log_every = 2
+    train.train(again, str(tmp_path / "again"), progress=False)
+    assert compiled.trace_count("train_step") == before
+    assert train.compiled_train_step(again, mesh) is step_fn
+
+
+def test_config_part_is_the_key_and_the_only_config_a_builder_sees(tiny_benchmark):
+    config = tiny_config(tiny_benchmark, 6)
+    part = compiled.config_part(config, train.STEP_CONFIG)
+    other = tiny_config(tiny_benchmark, 99)
+    other.train.log_every = 7
+    assert compiled.config_part(other, train.STEP_CONFIG) == part  # host-side settings: the same key
+    assert hash(compiled.config_part(other, train.STEP_CONFIG)) == hash(part)
+    other.loss.margin = float(config.loss.margin) + 0.5
+    assert compiled.config_part(other, train.STEP_CONFIG) != part  # a setting the step reads: another key
+    assert part.train.batch_size == config.train.batch_size and part.model.image_hw == tuple(config.model.image_hw)
+    with pytest.raises((AttributeError, KeyError)):
+        part.train.num_steps  # not part of the step: reading it fails instead of reusing a stale program
+    dropped = compiled.config_part(config, ("model",), drop=("model.image.pretrained",))
+    assert "pretrained" not in dropped.model.image and "window" in dropped.model.image
 
 
 def test_two_devices_match_one_device(tiny_benchmark, reference_run, tmp_path):

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 
@@ -26,6 +27,16 @@ def resolve_areas(config: ml_collections.ConfigDict) -> tuple[tuple[str, ...], t
     meta_train = tuple(a["name"] for a in areas if a.get("role") == "train")
     meta_test = tuple(a["name"] for a in areas if a.get("role") == "test")
     return train or meta_train, test or meta_test
+
+
+def with_resolved_areas(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """A copy of config with data.train_areas / test_areas as `resolve_areas` gives them (the
+    caller's config is left as it was: commands never mutate the config they are given)."""
+    train_areas, test_areas = resolve_areas(config)
+    resolved = copy.deepcopy(config)
+    with resolved.unlocked():
+        resolved.data.train_areas, resolved.data.test_areas = train_areas, test_areas
+    return resolved
 
 
 def ensure_benchmark(config: ml_collections.ConfigDict) -> None:

@@ -119,9 +119,7 @@ def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num
         # Centre the area in float64 so that float32 coverage is exact at KITTI-scale coordinates.
         centre = np.mean([s.mean(0) for s in samples], axis=0)
         samples = np.stack(samples) - centre
-        poses = np.stack(poses)
-        poses_centred = poses.copy()
-        poses_centred[:, :3, 3] += np.einsum("nij,j->ni", poses[:, :3, :3], centre)
+        poses_centred = np.stack([geometry.pose_in_frame_f64(pose, centre) for pose in poses])
         if len(set(sizes)) != 1:
             raise benchmark.BenchmarkFormatError(f"area {area}: images of different sizes {sorted(set(sizes))}")
         coverage = np.asarray(view_coverage(samples, poses_centred, np.stack(Ks), sizes[0], visible_distance))
@@ -218,9 +216,7 @@ def _load_item(data: TrainingSet, query: int, positive: int):
                                      centre)
 
     def centred(pose):
-        pose = np.array(pose, np.float64)
-        pose[:3, 3] += pose[:3, :3] @ centre
-        return pose
+        return geometry.pose_in_frame_f64(pose, centre)
 
     return (image, K.astype(np.float32), centred(query_entry.pose_cw).astype(np.float32),
             padded.astype(np.float32), valid, centred(positive_entry.pose_cw).astype(np.float32),

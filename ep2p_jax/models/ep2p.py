@@ -92,7 +92,7 @@ def compact_points(points: jax.Array, keep: jax.Array, budget: int) -> tuple[jax
 
 def content_dim(c: ml_collections.ConfigDict) -> int:
     """Descriptor dimensions the encoders write: all of descriptor_dim, less the view prior's."""
-    return c.descriptor_dim - (view.VIEW_PRIOR_DIMS if c.point.get("view_prior", False) else 0)
+    return c.descriptor_dim - (view.VIEW_PRIOR_DIMS if c.point.view_prior else 0)
 
 
 def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
@@ -100,7 +100,7 @@ def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
     return swin.SwinEncoder(embed_dim=c.image.embed_dim, depths=tuple(c.image.depths),
                             num_heads=tuple(c.image.num_heads), window=c.image.window, out_dim=content_dim(c),
                             layer_scale=c.image.layer_scale, patch_norm=c.image.patch_norm,
-                            absolute_position=c.image.get("absolute_position", False))
+                            absolute_position=c.image.absolute_position)
 
 
 def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastPointTransformer:
@@ -110,8 +110,8 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
         voxel_size=p.voxel_size, layers=tuple(p.layers), planes=tuple(p.planes), init_dim=p.init_dim,
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
         out_dim=content_dim(c), voxel_budgets=tuple(p.voxel_budgets),
-        coordinate_scale=p.get("coordinate_scale", 0.0), colour_features=p.get("colour_features", False),
-        view_features=VIEW_FEATURES if p.get("view_features", False) else 0)
+        coordinate_scale=p.coordinate_scale, colour_features=p.colour_features,
+        view_features=VIEW_FEATURES if p.view_features else 0)
 
 
 VIEW_FEATURES = view.VIEW_FEATURES  # re-exported: the encoder input width
@@ -141,15 +141,15 @@ class EP2PLoc(nn.Module):
         self.image_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
         self.point_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
         self.classifier = heads.PatchClassifier(tuple(c.heads.classifier_hidden), c.heads.classifier_cosine_scale,
-                                                c.heads.get("visibility_hidden", 0),
-                                                c.heads.get("cross_attention_heads", 0))
+                                                c.heads.visibility_hidden,
+                                                c.heads.cross_attention_heads)
         self.pixel_mlp = heads.PixelMLP(c.heads.pixel_hidden, c.descriptor_dim, c.heads.num_freqs)
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
-        if c.point.get("view_image", False):  # weight of the rendered view's features in the point descriptor
+        if c.point.view_image:  # weight of the rendered view's features in the point descriptor
             self.view_image_scale = self.param("view_image_scale", nn.initializers.ones, ())
-        if c.point.get("view_prior", False):  # strength of the view prior (a Gaussian of width ~26 px at 128 px)
+        if c.point.view_prior:  # strength of the view prior (a Gaussian of width ~26 px at 128 px)
             self.view_prior_scale = self.param("view_prior_scale", nn.initializers.ones, ())
-        if c.point.get("view_cross_layers", 0) > 0:
+        if c.point.view_cross_layers > 0:
             self.view_cross = heads.ViewCrossAttention(c.point.view_cross_layers, c.point.view_cross_heads)
 
     @property
@@ -164,7 +164,7 @@ class EP2PLoc(nn.Module):
     def encode_image(self, image: jax.Array) -> ImageEncoding:
         patch_desc = self.image_encoder(image)
         global_desc = self.image_vlad(patch_desc, jnp.ones(patch_desc.shape[:1], bool))
-        if self.config.point.get("view_prior", False):  # the patch centres, for the points' view prior
+        if self.config.point.view_prior:  # the patch centres, for the points' view prior
             image_hw = tuple(image.shape[:2])
             centres = view.patch_centres(self.patch_grid(image_hw), self.stride)
             patch_desc = jnp.concatenate([patch_desc, view.view_prior_features(centres, image_hw)], -1)
@@ -174,14 +174,14 @@ class EP2PLoc(nn.Module):
                       view_pose: jax.Array | None = None, view_K: jax.Array | None = None) -> PointEncoding:
         point_config, image_hw = self.config.point, tuple(self.config.image_hw)
         view_grid = view_uv = None
-        wants_view = any(point_config.get(key, False) for key in ("view_features", "view_image", "view_prior"))
+        wants_view = any(point_config[key] for key in ("view_features", "view_image", "view_prior"))
         if wants_view and (view_pose is None or view_K is None):
             raise ValueError("model.point.view_features / view_image / view_prior need the submap's own camera (view_pose "
                              "f32[4, 4] T_cw and view_K f32[3, 3], in the frame of the points)")
-        features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.get("view_features") else None
-        point_desc, aux = self.point_encoder(points, valid, colours if point_config.get("colour_features") else None,
+        features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.view_features else None
+        point_desc, aux = self.point_encoder(points, valid, colours if point_config.colour_features else None,
                                              features)
-        if point_config.get("view_image", False):
+        if point_config.view_image:
             if colours is None:
                 raise ValueError("model.point.view_image renders the submap's colours: pass colours f32[M, 3]")
             # the submap rendered into its own view, through the image encoder (shared weights), read
@@ -191,10 +191,10 @@ class EP2PLoc(nn.Module):
             uv, _ = geometry.project(points, view_pose, view_K)
             sampled = view.sample_grid(grid, uv, self.stride)
             point_desc = l2_normalize(point_desc + self.view_image_scale * sampled) * aux["point_valid"][:, None]
-            if point_config.get("view_cross_layers", 0) > 0:
+            if point_config.view_cross_layers > 0:
                 view_grid, view_uv = grid.reshape(-1, grid.shape[-1]), uv * aux["point_valid"][:, None]
         global_desc = self.point_vlad(point_desc, aux["point_valid"])
-        if point_config.get("view_prior", False):
+        if point_config.view_prior:
             # each point's place in its database view, against the patch centres' (`encode_image`): the
             # dot product adds scale x (cos(w du) + cos(w dv)) to the similarity (view.view_prior_features);
             # 0 behind that camera. After the global descriptor, which stays a descriptor of content.
@@ -206,7 +206,7 @@ class EP2PLoc(nn.Module):
 
     def classify_patches(self, point_desc: jax.Array, patch_desc: jax.Array, image_global: jax.Array | None = None,
                          view_grid: jax.Array | None = None, view_uv: jax.Array | None = None) -> jax.Array:
-        if self.config.point.get("view_cross_layers", 0) > 0:  # otherwise view_grid / view_uv are not read
+        if self.config.point.view_cross_layers > 0:  # otherwise view_grid / view_uv are not read
             point_desc, patch_desc = self.cross_descriptors(point_desc, patch_desc, view_grid, view_uv)
         return self.classifier(point_desc, patch_desc, context=image_global)
 

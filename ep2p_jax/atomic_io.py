@@ -1,10 +1,11 @@
-"""Atomic file writers: every output is written under a temporary name and renamed into place.
-
-An interrupted run therefore never leaves a half-written file under a final name (docs/design.md 2).
+"""Atomic file writers, the project's one way to write a file: every output is written under a
+temporary name in its folder and renamed into place, so an interrupted run, a full disk or a
+failing writer never leaves a half-written file under a final name (docs/design.md section 2).
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -18,20 +19,30 @@ import numpy as np
 TEMP_MARKER = ".tmp-"
 
 
-def atomic_write_bytes(path: str | os.PathLike, payload: bytes) -> None:
-    """Write `payload` to `path` via a temporary file in the same folder and os.replace."""
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "wb"):
+    """A handle ("wb" or "w", UTF-8) on a temporary file beside `path`, renamed to `path` when the
+    block ends without an exception; on any exception (KeyboardInterrupt included) the temporary
+    file is removed and `path` keeps what it held."""
+    if mode not in ("wb", "w"):
+        raise ValueError(f"atomic_open writes whole files: mode 'wb' or 'w', got {mode!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, temp_name = tempfile.mkstemp(prefix=path.name + TEMP_MARKER, dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(payload)
+        with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as handle:
+            yield handle
         os.replace(temp_name, path)
     except BaseException:
-        # KeyboardInterrupt included: the temporary file must not outlive the failed write.
         if os.path.exists(temp_name):
             os.unlink(temp_name)
         raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, payload: bytes) -> None:
+    """Write `payload` to `path` via a temporary file in the same folder and os.replace."""
+    with atomic_open(path, "wb") as handle:
+        handle.write(payload)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
