@@ -15,6 +15,10 @@ the database uses the submap's own camera. Here:
               run from that camera) at the submap's own camera, halfway, the true pose, and N cameras
               as far from the true pose as the own camera is, in random directions: whether render
               and compare can tell the truth from its neighbours;
+  random search (--search_rounds R) render and compare without the pose search: each round draws
+              --search_samples cameras around the best so far (uniform distances up to a radius
+              that halves every round from (2 m, 30 deg), random directions), encodes and
+              classifies the submap from each, and keeps the most self-consistent camera;
   rounds      start from the submap's own camera; each round encodes the submap from the current
               estimate, classifies, and takes `pose_search.search_pose` (score "gain", poses within
               (2 m, 30 deg) of the current one) as the next estimate: recall at (0.1 m, 1 deg),
@@ -51,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shrink", type=float, default=1.0, help="the prior radius is multiplied by this every round")
     parser.add_argument("--landscape", type=int, default=0,
                         help="score the true pose against this many random cameras as far from it as the own camera")
+    parser.add_argument("--search_rounds", type=int, default=0, help="rounds of the render-and-compare random search")
+    parser.add_argument("--search_samples", type=int, default=24, help="cameras drawn per random-search round")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
@@ -106,6 +112,11 @@ def main(argv: list[str] | None = None) -> int:
         pose[:3, :3], pose[:3, 3] = R, -R @ centre
         return pose
 
+    def around(pose, most_m, most_deg, rng):
+        """A camera up to most_m / most_deg from pose (uniform magnitudes, random directions)."""
+        return perturbed(pose, most_m * rng.uniform(), most_deg * rng.uniform(), rng)
+
+    search_errors = [[] for _ in range(args.search_rounds + 1)]
     landscape = []  # per pair: [own, half, true, random...] self-consistency scores
     hits = {b: [0, 0] for b in blends}
     round_errors = [[] for _ in range(args.rounds + 1)]
@@ -132,6 +143,21 @@ def main(argv: list[str] | None = None) -> int:
                                             for _ in range(args.landscape)]
             landscape.append([self_score(c, pair, valid_, jax.device_get(classify(*inputs, c.astype(np.float32), view_K))[1])
                               for c in cameras])
+        if args.search_rounds:
+            valid_ = np.flatnonzero(pair.valid)
+            score_of = lambda c: self_score(c, pair, valid_, jax.device_get(  # noqa: E731
+                classify(*inputs, c.astype(np.float32), view_K))[1])
+            best = np.asarray(pair.view_pose, np.float64)
+            best_score = score_of(best)
+            rng = np.random.default_rng(1000 + pairs)
+            search_errors[0].append(error(best, pair.query_pose))
+            for round_index in range(args.search_rounds):
+                most_m, most_deg = (r * 0.5 ** round_index for r in PRIOR_RADIUS)
+                for camera in [around(best, most_m, most_deg, rng) for _ in range(args.search_samples)]:
+                    score = score_of(camera)
+                    if score > best_score:
+                        best, best_score = camera, score
+                search_errors[round_index + 1].append(error(best, pair.query_pose))
         estimate = np.asarray(pair.view_pose, np.float64)
         round_errors[0].append(error(estimate, pair.query_pose))
         valid = np.flatnonzero(pair.valid)
@@ -172,6 +198,12 @@ def main(argv: list[str] | None = None) -> int:
         position, rotation = (np.array(e, float) for e in zip(*errors))
         rows.append({"round": index, **metrics.localization_recall(position, rotation),
                      "median_position_m": float(np.median(position)), "median_rotation_deg": float(np.median(rotation))})
+    search_rows = []
+    for index, errors in enumerate(search_errors if args.search_rounds else []):
+        position, rotation = (np.array(e, float) for e in zip(*errors))
+        search_rows.append({"round": index, **metrics.localization_recall(position, rotation),
+                            "median_position_m": float(np.median(position)),
+                            "median_rotation_deg": float(np.median(rotation))})
     print(f"render-and-compare on {pairs} held-out pairs of {args.workdir} (step {step})")
     print("oracle camera (fraction of the way to the true pose) -> top-1 in image: "
           + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle.items()))
@@ -184,10 +216,15 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
               f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
+    if search_rows:
+        print(f"random search ({args.search_samples} cameras per round, radius halving from {PRIOR_RADIUS}):")
+        for row in search_rows:
+            print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
+                  f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
     result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "oracle_top1_in_image": oracle,
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
-              "landscape": summary, "seconds": time.perf_counter() - start}
+              "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples, "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))
     write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"render_refine_{name}.json"), result)
     return 0
