@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="score the true pose against this many random cameras as far from it as the own camera")
     parser.add_argument("--search_rounds", type=int, default=0, help="rounds of the render-and-compare random search")
     parser.add_argument("--search_samples", type=int, default=24, help="cameras drawn per random-search round")
+    parser.add_argument("--contrast", action="store_true",
+                        help="self-consistency minus the same score with a blank (grey) query image: what the "
+                             "camera alone (the view prior, the rendering) makes the classifier predict is removed")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
@@ -145,8 +148,14 @@ def main(argv: list[str] | None = None) -> int:
                               for c in cameras])
         if args.search_rounds:
             valid_ = np.flatnonzero(pair.valid)
-            score_of = lambda c: self_score(c, pair, valid_, jax.device_get(  # noqa: E731
-                classify(*inputs, c.astype(np.float32), view_K))[1])
+            blank_inputs = (inputs[0], np.zeros_like(inputs[1])) + inputs[2:]
+
+            def score_of(c):
+                score = self_score(c, pair, valid_, jax.device_get(classify(*inputs, c.astype(np.float32), view_K))[1])
+                if args.contrast:
+                    score -= self_score(c, pair, valid_, jax.device_get(
+                        classify(*blank_inputs, c.astype(np.float32), view_K))[1])
+                return score
             best = np.asarray(pair.view_pose, np.float64)
             best_score = score_of(best)
             rng = np.random.default_rng(1000 + pairs)
@@ -224,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "oracle_top1_in_image": oracle,
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
-              "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples, "seconds": time.perf_counter() - start}
+              "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples,
+              "contrast": args.contrast, "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))
     write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"render_refine_{name}.json"), result)
     return 0

@@ -9,8 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from ep2p_jax import evaluate, metrics
-from ep2p_jax.data import batching, benchmark
+from ep2p_jax import config as config_lib, evaluate, metrics
+from ep2p_jax.data import areas, batching, benchmark
 from _eval_helpers import copy_workdir
 from conftest import tiny_config
 
@@ -23,8 +23,11 @@ PLOTS = ("recall_vs_threshold.png", "global_recall_at_k.png", "ipr_before_after.
 def evaluated(reference_run, tiny_benchmark, tmp_path_factory):
     workdir = copy_workdir(reference_run, tmp_path_factory.mktemp("evaluate") / "run")
     config = tiny_config(tiny_benchmark, 6)
+    given = config_lib.to_json(config)
     returned = evaluate.evaluate(config, str(workdir), progress=False)
-    return workdir, config, returned
+    assert config_lib.to_json(config) == given  # evaluate leaves the caller's config as it was
+    # the areas as evaluate resolved them (benchmark.json's roles: the tiny config names none)
+    return workdir, areas.with_resolved_areas(config), returned
 
 
 def test_results_json_has_exactly_the_pinned_keys(evaluated):
