@@ -35,11 +35,12 @@ def test_reclassify_encodes_every_retrieved_submap_from_the_camera_in_its_own_fr
         jnp.asarray(points), jnp.asarray(valid), jnp.zeros((2, budget, dim), jnp.float16),
         jnp.zeros((2, config.global_dim), jnp.float32), jnp.asarray(offsets), jnp.zeros((2, 3), jnp.float32),
         jnp.zeros((2, 0, 1), jnp.float16), jnp.zeros((2, 0, 2), jnp.float32), jnp.asarray(colours))
-    got = np.asarray(localize.make_reclassify(model)(params, pixels, db, jnp.array([0, 1]), jnp.asarray(pose),
-                                                     jnp.asarray(K)))
+    reclassify = localize.make_reclassify(model)  # one compilation for both cameras
+    got = np.asarray(reclassify(params, pixels, db, jnp.array([0, 1]), jnp.asarray(pose), jnp.asarray(K)))
     assert got.shape == (2, budget, 1 + int(np.prod(model.patch_grid((h, w)))))
 
-    def expected(points, valid, colours, camera):  # op by op (no second compilation of the model)
+    @jax.jit  # one compilation for both submaps (op by op took two minutes)
+    def expected(points, valid, colours, camera):
         image = model.apply(params, pixels, method=EP2PLoc.encode_image)
         enc = model.apply(params, points, valid, colours, camera, K, method=EP2PLoc.encode_points)
         return jax.nn.log_softmax(model.apply(params, enc.point_desc, image.patch_desc, image.global_desc,
@@ -53,6 +54,5 @@ def test_reclassify_encodes_every_retrieved_submap_from_the_camera_in_its_own_fr
     # the camera matters (the model reads its submaps from it)
     moved = pose.copy()
     moved[0, 3] += 1.0
-    other = np.asarray(localize.make_reclassify(model)(params, pixels, db, jnp.array([0, 1]), jnp.asarray(moved),
-                                                       jnp.asarray(K)))
+    other = np.asarray(reclassify(params, pixels, db, jnp.array([0, 1]), jnp.asarray(moved), jnp.asarray(K)))
     assert np.abs(other - got).max() > 2e-2
