@@ -52,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--select", choices=("found", "consistent"), default="found",
                         help="found: every round takes the search's pose; consistent: the round keeps whichever of the "
                              "current and the found pose scores higher under the classifier run from that pose")
+    parser.add_argument("--searches_per_round", type=int, default=1,
+                        help="with --select consistent: independent pose searches (seeds) per round, the most "
+                             "self-consistent of their poses and the current one kept")
     parser.add_argument("--shrink", type=float, default=1.0, help="the prior radius is multiplied by this every round")
     parser.add_argument("--landscape", type=int, default=0,
                         help="score the true pose against this many random cameras as far from it as the own camera")
@@ -176,11 +179,15 @@ def main(argv: list[str] | None = None) -> int:
             if current_score is None:
                 current_score = self_score(estimate, pair, valid, log_q)
             radius = tuple(r * args.shrink ** round_index for r in PRIOR_RADIUS)
-            found = pose_search.search_pose(pair.points[valid], log_q[valid], pair.query_K, image_hw, model.stride,
-                                            grid_hw, hypotheses=args.hypotheses, candidates=args.candidates,
-                                            seed=pairs * 10 + round_index, score="gain", prior_pose=estimate,
-                                            prior_radius=radius)
-            if np.all(np.isfinite(found.pose)):
+            searches = [pose_search.search_pose(pair.points[valid], log_q[valid], pair.query_K, image_hw,
+                                                model.stride, grid_hw, hypotheses=args.hypotheses,
+                                                candidates=args.candidates,
+                                                seed=pairs * 10 + round_index + 100003 * attempt, score="gain",
+                                                prior_pose=estimate, prior_radius=radius)
+                        for attempt in range(args.searches_per_round if args.select == "consistent" else 1)]
+            for found in searches:
+                if not np.all(np.isfinite(found.pose)):
+                    continue
                 if args.select == "found":
                     estimate = found.pose
                 else:  # render from the found pose and compare: keep it only when it is more self-consistent
@@ -234,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
               "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples,
-              "contrast": args.contrast, "seconds": time.perf_counter() - start}
+              "contrast": args.contrast, "searches_per_round": args.searches_per_round, "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))
     write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"render_refine_{name}.json"), result)
     return 0
