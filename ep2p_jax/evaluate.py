@@ -17,6 +17,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from tqdm import tqdm
@@ -115,12 +116,6 @@ def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndar
     return PointCounts(patch_correct=patch[0], points=patch[1], pixel_correct=pixel[0], pixel_counted=pixel[1],
                        always_not_in_image_correct=baseline[0], best_patch_correct=best_correct,
                        in_image=int(in_image.sum()))
-
-
-def view_covers(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config) -> np.ndarray:
-    """bool[Q, S]: submap s covers query q (>= data.positive_min_coverage of its points inside
-    the view with 0 < z < data.visible_distance under the true pose), the recall@k criterion."""
-    return view_coverage(db, poses, Ks, config) >= config.data.positive_min_coverage
 
 
 def coverage_samples(db: database_lib.Database) -> tuple[np.ndarray, np.ndarray]:
@@ -272,6 +267,8 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
 
     run(0, queries[0][1])  # compile outside the timed loop (runtime = loading to pose, warm)
     samples = None if registration else coverage_samples(db)
+    if samples is not None:  # on the device once, not with every query's coverage
+        samples = (jnp.asarray(samples[0], jnp.float32), samples[1])
     rows, coverage, distances, reported, pairs = [], [], [], [], []
     counts = PointCounts()
     # one pass: each query's image and own submap are loaded once, for its pose, counts and pair

@@ -100,3 +100,20 @@ def test_restoring_from_a_mistyped_workdir_creates_nothing(tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         localize.restore_params(str(missing), load("tiny"))
     assert not missing.exists()
+
+
+def test_a_workdir_config_written_before_a_key_existed_reads_it_at_the_base_value(tmp_path):
+    """config.from_json fills the keys an older config.json lacks from the base config (the paper's or
+    "off"), so code reads base keys directly; the keys the file has keep their values."""
+    import json
+
+    config = load("synthetic")
+    path = tmp_path / "config.json"
+    config_lib.write_config(config, path)
+    data = json.loads(path.read_text())
+    del data["model"]["point"]["view_prior"], data["loss"]["render_pose_jitter_m"]
+    data["train"]["num_steps"] = 1234
+    path.write_text(json.dumps(data))
+    read = config_lib.from_json(path)
+    assert read.model.point.view_prior is False and read.loss.render_pose_jitter_m == 0.0
+    assert read.train.num_steps == 1234 and read.model.image_hw == tuple(config.model.image_hw)
