@@ -63,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--contrast", action="store_true",
                         help="self-consistency minus the same score with a blank (grey) query image: what the "
                              "camera alone (the view prior, the rendering) makes the classifier predict is removed")
+    parser.add_argument("--data_root", default=None,
+                        help="another benchmark (e.g. another seed) in place of the workdir's data.root: the same "
+                             "trained model on pairs of a scene it never saw")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
@@ -80,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     compile_cache.enable_persistent_cache()
     start = time.perf_counter()
     config = localize_lib.workdir_config(args.workdir)
+    if args.data_root is not None:
+        with config.unlocked():
+            config.data.root = args.data_root
     params, step = localize_lib.restore_params(args.workdir, config, args.step)
     model = EP2PLoc(config.model)
     image_hw = tuple(config.model.image_hw)
@@ -241,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
               "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples,
-              "contrast": args.contrast, "searches_per_round": args.searches_per_round, "seconds": time.perf_counter() - start}
+              "contrast": args.contrast, "data_root": config.data.root, "searches_per_round": args.searches_per_round, "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))
     write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"render_refine_{name}.json"), result)
     return 0

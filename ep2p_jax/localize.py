@@ -154,6 +154,7 @@ def epnp_ransac(x2d: np.ndarray, x3d: np.ndarray, valid: np.ndarray, K: np.ndarr
 _GATHER = jax.jit(gather_retrieved)
 REFINE_RADIUS = (2.0, 30.0)  # eval.refine_rounds: the first round's poses within this of the estimate (m, deg) ...
 REFINE_SHRINK = 0.6  # ... and every later round's radius this much smaller
+REFINE_SEED_STRIDE = 100003  # eval.refine_searches: search j of round r is seeded r + 1 + j * this
 
 
 def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.ndarray, log_prob: np.ndarray,
@@ -195,8 +196,9 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     """eval.pnp=likelihood on the host: `pose_search.search_pose` over the retrieved submaps' points
     (minimal samples within each submap, the score over all of them), then eval.refine_rounds rounds of
     render and compare: `reclassify(pose_local)` -> class log-probabilities of the retrieved points with
-    the submaps encoded from that camera; the search from them (within a shrinking radius of the
-    estimate) replaces the estimate when its own reclassification scores it higher.
+    the submaps encoded from that camera; eval.refine_searches searches from them (independent seeds,
+    within a shrinking radius of the estimate), each reclassified from its own pose, and the most
+    self-consistent replaces the estimate when it scores higher than the estimate does.
     Returns (pose_local f64[4, 4] in the anchor frame, inliers: see `_search`)."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(out.retrieved)))
     k = len(out.retrieved)
@@ -210,13 +212,18 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
         if current is None:
             current = _self_score(config, pose, points, valid, log_prob, K)
         radius = tuple(r * REFINE_SHRINK ** index for r in REFINE_RADIUS)
-        found, _, found_inliers = _search(config, points, valid, log_prob, K, k, seed=index + 1, prior_pose=pose,
-                                          prior_radius=radius)
-        if not np.all(np.isfinite(found)):
-            continue
-        score = _self_score(config, found, points, valid, reclassify(found), K)
-        if score > current:
-            pose, current, inliers = found, score, found_inliers
+        best = None  # the most self-consistent of this round's searches: (score, pose, inliers)
+        for attempt in range(int(config.eval.refine_searches)):
+            found, _, found_inliers = _search(config, points, valid, log_prob, K, k,
+                                              seed=index + 1 + REFINE_SEED_STRIDE * attempt, prior_pose=pose,
+                                              prior_radius=radius)
+            if not np.all(np.isfinite(found)):
+                continue
+            score = _self_score(config, found, points, valid, reclassify(found), K)
+            if best is None or score > best[0]:
+                best = (score, found, found_inliers)
+        if best is not None and best[0] > current:
+            current, pose, inliers = best
     return pose, inliers
 
 
