@@ -247,7 +247,9 @@ def main(argv: list[str] | None = None) -> int:
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
               "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples,
-              "contrast": args.contrast, "data_root": config.data.root, "searches_per_round": args.searches_per_round, "seconds": time.perf_counter() - start}
+              "contrast": args.contrast, "data_root": config.data.root, "searches_per_round": args.searches_per_round,
+              "pair_errors": [[[round(e[0], 4), round(e[1], 3)] for e in errors] for errors in round_errors],
+              "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))
     write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"render_refine_{name}.json"), result)
     return 0

@@ -24,9 +24,20 @@ def checkpoint_manager(workdir: str, config: ml_collections.ConfigDict, create: 
     return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, "checkpoints")), options=options)
 
 
-def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None = None,
-                   set_aside: bool = False) -> tuple[dict, int]:
+def _tree(state):
+    """What a checkpoint holds for `state`: a TrainState's `checkpoint_tree()`, any other pytree as it is."""
+    return state.checkpoint_tree() if hasattr(state, "checkpoint_tree") else state
+
+
+def save_state(manager: ocp.CheckpointManager, step: int, state, force: bool = False) -> None:
+    """Save `state` (a TrainState or any pytree) as checkpoint `step` (asynchronously: orbax)."""
+    manager.save(step, args=ocp.args.StandardSave(_tree(state)), force=force)
+
+
+def restore_latest(manager: ocp.CheckpointManager, state, step: int | None = None,
+                   set_aside: bool = False) -> tuple:
     """(state, step) from the latest checkpoint (or the given step's), or the given state and 0.
+    `state` (a TrainState, or any pytree of arrays or shapes) is the template; the result has its type.
 
     Without a given step, a latest checkpoint that does not restore while an earlier one does (a
     crash or a full disk during the save) is skipped with a warning; `set_aside` (training) renames it
@@ -37,7 +48,7 @@ def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None
     candidates = sorted(manager.all_steps(), reverse=True) if step is None else [step]
     if not candidates:
         return state, 0
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
+    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _tree(state))
     first_error, unreadable = None, []
     for candidate in candidates:
         try:
@@ -55,6 +66,8 @@ def restore_latest(manager: ocp.CheckpointManager, state: dict, step: int | None
         if unreadable and set_aside:
             distributed.barrier("set_aside")
             manager.reload()
+        if hasattr(state, "from_checkpoint_tree"):
+            restored = type(state).from_checkpoint_tree(restored)
         return restored, int(candidate)
     raise CheckpointMismatchError(
         f"checkpoint {candidates[0]} in {manager.directory} does not match this config's model and trainer state "

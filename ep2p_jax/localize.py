@@ -466,7 +466,7 @@ def restore_params(workdir: str, config: ml_collections.ConfigDict, step: int | 
     abstract = jax.eval_shape(lambda rng: train_state.create_state(config, rng, pretrained=False)[2],
                               jax.random.PRNGKey(0))  # shapes only: no pretrained file is read
     state, step = checkpoints.restore_latest(manager, abstract, step)
-    return state["params"], step
+    return state.params, step
 
 
 def workdir_config(workdir: str) -> ml_collections.ConfigDict:

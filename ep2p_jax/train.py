@@ -24,18 +24,17 @@ import ml_collections
 import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
-import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from ep2p_jax import compile_cache, compiled
 from ep2p_jax import distributed
-from ep2p_jax.atomic_io import atomic_open
 from ep2p_jax.checkpoints import (CheckpointMismatchError, MetricsLog, WorkdirBusyError, checkpoint_manager,  # noqa: F401
-                                  config_difference, read_metrics, restore_latest, workdir_lock)
+                                  config_difference, read_metrics, restore_latest, save_state, workdir_lock)
+from ep2p_jax.loss_plots import plot_loss_curves
 from ep2p_jax.data.areas import ensure_benchmark, resolve_areas, with_resolved_areas  # noqa: F401 (part of train's API)
-from ep2p_jax.train_state import create_state, learning_rate_schedule, make_optimizer  # noqa: F401
+from ep2p_jax.train_state import TrainState, create_state, learning_rate_schedule, make_optimizer  # noqa: F401
 from ep2p_jax import config as config_lib
 from ep2p_jax import losses
 from ep2p_jax.data import batching
@@ -102,7 +101,7 @@ def clean_gradients(grads, clip_norm: float):
 
 
 def make_train_step(model: EP2PLoc, optimizer: optax.GradientTransformation, config: ml_collections.ConfigDict):
-    """train_step(state, batch, rng) -> (state, metrics), written per device over axis AXIS.
+    """train_step(state: TrainState, batch, rng) -> (state, metrics), written per device over axis AXIS.
 
     Runs under shard_map without varying-axis type checks (the PnP's while loops carry
     constants): each device differentiates its local-mean loss — the all_gather of the
@@ -123,39 +122,39 @@ def make_train_step(model: EP2PLoc, optimizer: optax.GradientTransformation, con
 
         def loss_fn(params):
             return losses.total_loss(params, model, batch.image, batch.K, batch.area, positives, item_rngs, config,
-                                     axis_name=AXIS, kl_state=(state["kl_norm_ema"], state["step"]))
+                                     axis_name=AXIS, kl_state=(state.kl_norm_ema, state.step))
 
-        (_, (metrics, new_kl_norm_ema)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+        (_, (metrics, new_kl_norm_ema)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         # The update runs on one flat vector, not leaf by leaf: the elementwise work over a few
         # hundred parameter arrays (mean over devices, sanitising, clipping, Adam, the finite
         # check) compiled to thousands of tiny kernels and tripled the step's compile time.
         flat_grads, unravel = ravel_pytree(grads)
-        flat_params = ravel_pytree(state["params"])[0]
+        flat_params = ravel_pytree(state.params)[0]
         flat_grads = jax.lax.pmean(flat_grads, AXIS)
         metrics = jax.lax.pmean(metrics, AXIS)
         finite_grads = jnp.where(jnp.isfinite(flat_grads), flat_grads, 0.0)
         for module, (start, stop) in _module_slices(grads).items():  # which part of the network, before clipping
             metrics[f"grad_norm_{module}"] = safe_global_norm(finite_grads[start:stop])
         flat_grads, grad_norm, nonfinite = clean_gradients(flat_grads, config.train.grad_clip_norm)
-        updates, opt_state = optimizer.update(flat_grads, state["opt_state"], flat_params)
+        updates, opt_state = optimizer.update(flat_grads, state.opt_state, flat_params)
         new_params = optax.apply_updates(flat_params, updates)
         # A non-finite update (possible only if every guard above failed) is skipped: parameters
         # and Adam moments stay; metrics["skipped"] reports it and the loop stops on repeats.
         finite = jnp.all(jnp.isfinite(new_params))
         new_params = jnp.where(finite, new_params, flat_params)
-        opt_state = jax.tree_util.tree_map(lambda new, old: jnp.where(finite, new, old), opt_state, state["opt_state"])
+        opt_state = jax.tree_util.tree_map(lambda new, old: jnp.where(finite, new, old), opt_state, state.opt_state)
         metrics["skipped"] = 1.0 - finite.astype(jnp.float32)
         metrics["grad_nonfinite"] = nonfinite
         metrics["grad_norm"] = grad_norm
         metrics["param_norm"] = safe_global_norm(new_params)
         params = unravel(new_params)
-        metrics["learning_rate"] = schedule(state["step"])
+        metrics["learning_rate"] = schedule(state.step)
         # the KL normaliser's average (the loss's own state, computed from global-batch means, so
         # the same on every device) advances only with an applied update, like the parameters
-        kl_norm_ema = jnp.where(finite, new_kl_norm_ema, state["kl_norm_ema"])
+        kl_norm_ema = jnp.where(finite, new_kl_norm_ema, state.kl_norm_ema)
         if config.loss.kl_norm_momentum > 0:
             metrics["kl_norm_ema"] = new_kl_norm_ema  # logged, as before
-        return {"step": state["step"] + 1, "params": params, "opt_state": opt_state, "kl_norm_ema": kl_norm_ema}, metrics
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state, kl_norm_ema=kl_norm_ema), metrics
 
     return train_step
 
@@ -209,61 +208,6 @@ def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
     if jax.process_count() > 1:
         tree = jax.device_get(tree)
     return jax.device_put(tree, NamedSharding(mesh, P()))
-
-
-# ---------------------------------------------------------------------------- checkpoints, logs
-
-
-def _running_median(values: np.ndarray, window: int) -> np.ndarray:
-    """Median of the last `window` values at each position (NaN-aware)."""
-    def median(chunk):
-        chunk = chunk[~np.isnan(chunk)]
-        return float(np.median(chunk)) if chunk.size else np.nan
-
-    return np.array([median(values[max(0, i - window + 1):i + 1]) for i in range(len(values))])
-
-
-def plot_loss_curves(workdir: str) -> str | None:
-    """DIR/loss_curves.png: the total loss and each term on its own axes (logged values and their
-    running median: batches of a few items swing a lot), and the patch classification on the
-    training batches, against the step."""
-    records = read_metrics(workdir)
-    if not records:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = np.array([r["step"] for r in records])
-    window = max(1, len(records) // 10)
-
-    def series(name):
-        return np.array([r.get(name, np.nan) for r in records], np.float64)
-
-    figure, axes = plt.subplots(2, 3, figsize=(13, 6.5))
-    for ax, name in zip(axes.flat, ("loss", "global", "patch", "pixel", "kl")):
-        values = series(name)
-        ax.plot(steps, values, color="C0", alpha=0.3, linewidth=0.8, label="logged")
-        ax.plot(steps, _running_median(values, window), color="C0", label=f"median of {window}")
-        ax.set_title({"loss": "total loss", "kl": "kl (raw; normalised in the loss)"}.get(name, name))
-        ax.set_xlabel("step")
-        ax.legend(fontsize=8)
-    ax = axes.flat[5]
-    for name, label, style in (("patch_accuracy", "patch accuracy", "-"),
-                               ("patch_accuracy_baseline", 'always "not in image"', "--"),
-                               ("patch_accuracy_in_image", "best patch of in-image points", "-")):
-        ax.plot(steps, _running_median(series(name), window), style, label=label)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("step")
-    ax.set_title(f"patch classification, training batches (median of {window})", fontsize=10)
-    ax.legend(fontsize=8)
-    figure.tight_layout()
-    path = os.path.join(workdir, "loss_curves.png")
-    with atomic_open(path) as handle:
-        figure.savefig(handle, dpi=100, format="png")
-    plt.close(figure)
-    return path
 
 
 # ---------------------------------------------------------------------------- the loop
@@ -391,13 +335,13 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
                                 steps_s=f"{steps_per_s:.2f}")
             bar.update(1)
             if saves:
-                manager.save(done, args=ocp.args.StandardSave(state))
+                save_state(manager, done, state)
             if distributed.any_process(_TERMINATE.is_set()):  # processes stop at the same step
                 raise _Terminated("SIGTERM")
     except KeyboardInterrupt:
-        completed = int(jax.device_get(state["step"]))
+        completed = int(jax.device_get(state.step))
         if manager.latest_step() != completed:
-            manager.save(completed, args=ocp.args.StandardSave(state), force=True)
+            save_state(manager, completed, state, force=True)
         manager.wait_until_finished()
         print(f"\ninterrupted: saved a checkpoint at step {completed} in {workdir}/checkpoints", file=sys.stderr)
         raise

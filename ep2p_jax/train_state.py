@@ -1,9 +1,12 @@
-"""The trainer state: model, Adam with the paper's schedule, and the initial
-{step, params, opt_state, kl_norm_ema} (what checkpoints hold; `localize` restores its params)."""
+"""The trainer state: model, Adam with the paper's schedule, and the initial `TrainState`
+(what checkpoints hold; `localize` restores its params)."""
 
 from __future__ import annotations
 
 import sys
+from typing import Any
+
+import flax.struct
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +21,26 @@ from ep2p_jax.models.ep2p import EP2PLoc
 # What the state's initialiser reads (its cache key; where pretrained weights come from does not
 # change the init program): tests and sweeps create states many times
 INIT_CONFIG = ("model", "train.learning_rate", "train.lr_decay_steps", "train.warmup_steps")
+
+
+@flax.struct.dataclass
+class TrainState:
+    """What a training step reads and writes. The fields are in the order a dict of them flattens
+    in, so the compiled step's arguments are what they were when the state was a dict, and a
+    checkpoint holds `checkpoint_tree()`: the same dict layout as every earlier checkpoint."""
+
+    kl_norm_ema: jax.Array  # the loss's own state: the KL normaliser's running average (losses.kl_normaliser)
+    opt_state: Any  # Adam over the flat parameter vector (train.make_train_step)
+    params: Any  # the model's variables {"params": {module: ...}}
+    step: jax.Array  # int32: updates applied (or skipped as non-finite) so far
+
+    def checkpoint_tree(self) -> dict:
+        return {"kl_norm_ema": self.kl_norm_ema, "opt_state": self.opt_state, "params": self.params,
+                "step": self.step}
+
+    @classmethod
+    def from_checkpoint_tree(cls, tree: dict) -> "TrainState":
+        return cls(**tree)
 
 
 def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
@@ -37,8 +60,8 @@ def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransform
 
 
 def create_state(config: ml_collections.ConfigDict, rng: jax.Array, pretrained: bool = True,
-                 ) -> tuple[EP2PLoc, optax.GradientTransformation, dict]:
-    """Model, optimizer and the initial state {step, params, opt_state} (jitted init, cached).
+                 ) -> tuple[EP2PLoc, optax.GradientTransformation, TrainState]:
+    """Model, optimizer and the initial `TrainState` (jitted init, cached).
 
     The optimizer state is over the flat parameter vector (see `make_train_step`). With
     `pretrained` (a fresh run; a resumed one passes False) the image encoder starts from
@@ -48,7 +71,7 @@ def create_state(config: ml_collections.ConfigDict, rng: jax.Array, pretrained: 
     optimizer = make_optimizer(config)
     state = _compiled_init(compiled.config_part(config, INIT_CONFIG, drop=("model.image.pretrained",)))(rng)
     if pretrained:
-        state = {**state, "params": load_pretrained(config, state["params"])}
+        state = state.replace(params=load_pretrained(config, state.params))
     return model, optimizer, state
 
 
@@ -58,9 +81,8 @@ def _compiled_init(init_config: ml_collections.FrozenConfigDict):
 
     def init(rng):
         params = model.init_params(rng)
-        return {"step": jnp.zeros((), jnp.int32), "params": params,
-                "opt_state": optimizer.init(ravel_pytree(params)[0]),
-                "kl_norm_ema": jnp.zeros((), jnp.float32)}  # losses.kl_normaliser
+        return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                          opt_state=optimizer.init(ravel_pytree(params)[0]), kl_norm_ema=jnp.zeros((), jnp.float32))
 
     return jax.jit(compiled.traced("init_state", init))
 

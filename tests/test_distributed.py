@@ -118,8 +118,8 @@ def test_two_processes_reproduce_the_one_process_losses(two_process_run, referen
     config = tiny_config(tiny_benchmark, 2)
     _, _, initial = train.create_state(config, jax.random.fold_in(jax.random.PRNGKey(config.seed), 0))
     restored, step = train.restore_latest(ocp.CheckpointManager(str(workdir / "checkpoints")), initial)
-    assert step == 2 and int(restored["step"]) == 2
-    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(restored["params"]))
+    assert step == 2 and int(restored.step) == 2
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(restored.params))
 
 
 def test_a_killed_process_stops_the_other_with_one_line(two_process_run, tiny_benchmark, tmp_path):

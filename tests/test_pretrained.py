@@ -342,7 +342,7 @@ def test_the_config_key_loads_at_initialisation_and_not_on_resume(tmp_path, caps
     with pytest.raises(FileNotFoundError, match="gone.npz': no such file"):
         jax.eval_shape(lambda rng: train_state.create_state(missing, rng)[2], jax.random.PRNGKey(0))
     # the initial parameters: the image encoder from the file, our additions and the rest as initialised
-    params = jax.tree_util.tree_map(lambda s: np.full(s.shape, 7.0, s.dtype), abstract["params"])
+    params = jax.tree_util.tree_map(lambda s: np.full(s.shape, 7.0, s.dtype), abstract.params)
     loaded = train_state.load_pretrained(config, params)
     encoder = loaded["params"]["image_encoder"]
     np.testing.assert_array_equal(encoder["SwinBlock_3"]["Dense_0"]["kernel"], state["layers.2.blocks.0.mlp.fc1.weight"].T)

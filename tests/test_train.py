@@ -14,7 +14,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from ep2p_jax import compiled, config as config_lib, train
+from ep2p_jax import compiled, config as config_lib, loss_plots, train
 from conftest import REPO, tiny_config
 
 TERMS = ("loss", "global", "patch", "pixel", "kl")
@@ -46,11 +46,11 @@ def test_end_to_end_step_writes_outputs_and_changes_parameters(reference_run, ti
     config = tiny_config(tiny_benchmark, 6)
     _, _, initial = train.create_state(config, jax.random.fold_in(jax.random.PRNGKey(config.seed), 0))
     restored, step = train.restore_latest(manager, initial)
-    assert step == 6 and int(restored["step"]) == 6
+    assert step == 6 and int(restored.step) == 6
     moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
-                                   restored["params"], initial["params"])
+                                   restored.params, initial.params)
     assert max(jax.tree_util.tree_leaves(moved)) > 0
-    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(restored["params"]))
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(restored.params))
 
 
 def test_determinism_and_resume_from_checkpoint(reference_run, tiny_benchmark, tmp_path):
@@ -177,8 +177,8 @@ def test_restoring_a_checkpoint_of_another_structure_names_the_problem(tmp_path)
 
 def test_running_median_of_the_loss_plot():
     values = np.array([1.0, 5.0, 2.0, 8.0, np.nan])
-    np.testing.assert_allclose(train._running_median(values, 2), [1.0, 3.0, 3.5, 5.0, 8.0])
-    np.testing.assert_allclose(train._running_median(values, 1), values)  # an all-NaN window is NaN
+    np.testing.assert_allclose(loss_plots._running_median(values, 2), [1.0, 3.0, 3.5, 5.0, 8.0])
+    np.testing.assert_allclose(loss_plots._running_median(values, 1), values)  # an all-NaN window is NaN
 
 
 def test_sigterm_saves_a_checkpoint_and_exits_143(tiny_benchmark, reference_run, tmp_path):
