@@ -1,0 +1,116 @@
+"""Photometric render and compare on the learning probe's held-out pairs (no learning in the score).
+
+Usage:
+    python benchmarks/photometric_probe.py CONFIG --workdir DIR [--step S] [--data_root ROOT]
+        [--rounds 8] [--samples 64] [--out JSON]
+
+Each held-out pair of benchmarks/learning.py (a test query and the database submap covering most of
+its view) is scored by how well the map's point colours agree with the query image from a camera:
+the visible points (a coarse depth buffer) projected, the image sampled at their pixels, and the
+normalised cross-correlation of point and image colours (`ep2p_jax.photometric`). Reports
+
+  landscape  the score at the true pose, at the submap's own (database) camera and at --landscape
+             cameras as far from the truth as the own camera, in random directions: whether the
+             photometric score can tell the truth from its neighbours;
+  search     from the own camera, --rounds rounds of --samples cameras drawn around the best so far
+             (up to (1 m, 20 deg), the radius halving every other round), the best kept:
+             then `photometric.pattern_search` from the best (the last row): recall at (0.1 m, 1 deg),
+             (0.25 m, 2 deg), (1 m, 5 deg) and the median errors per round.
+
+Prints a table, writes JSON (default benchmarks/results/photometric_<workdir name>.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+REPO = os.path.dirname(os.path.abspath(os.path.dirname(__file__)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("config", help="unused when --workdir has a config.json (kept for symmetry with learning.py)")
+    parser.add_argument("--workdir", required=True)
+    parser.add_argument("--step", type=int, default=None)
+    parser.add_argument("--data_root", default=None, help="another benchmark in place of the workdir's data.root")
+    parser.add_argument("--rounds", type=int, default=8)
+    parser.add_argument("--samples", type=int, default=64)
+    parser.add_argument("--radius", default="1.0,20.0", help="the first round's largest step (m, deg)")
+    parser.add_argument("--landscape", type=int, default=8)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    from ep2p_jax import geometry, photometric
+    from ep2p_jax import localize as localize_lib
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import learning_baselines as baselines
+    from _results import write_results
+
+    start = time.perf_counter()
+    config = localize_lib.workdir_config(args.workdir)
+    if args.data_root is not None:
+        with config.unlocked():
+            config.data.root = args.data_root
+    radius_m, radius_deg = (float(v) for v in args.radius.split(","))
+    thresholds = ((0.1, 1.0), (0.25, 2.0), (1.0, 5.0))
+
+    def error(pose, truth):
+        return tuple(float(e) for e in geometry.pose_errors(pose, truth))
+
+    landscape, errors, pairs = [], [[] for _ in range(args.rounds + 2)], 0
+    for pair in baselines._baseline_pairs(config, args.workdir, args.step):
+        if pair.colours is None:
+            raise ValueError("the photometric probe needs a coloured benchmark (format 2)")
+        pairs += 1
+        rng = np.random.default_rng(pairs)
+        keep = np.flatnonzero(pair.valid)
+        scene = photometric.Scene(pair.points[keep].astype(np.float64), pair.colours[keep].astype(np.float64),
+                                  pair.pixels.astype(np.float64), pair.query_K.astype(np.float64))
+        truth, own = pair.query_pose, np.asarray(pair.view_pose, np.float64)
+        own_m, own_deg = error(own, truth)
+        others = [photometric.perturbed(truth, own_m, own_deg, rng) for _ in range(args.landscape)]
+        landscape.append([scene.score(truth), scene.score(own)] + [scene.score(p) for p in others])
+        best, trace = photometric.local_search(scene, own, rounds=args.rounds, samples=args.samples,
+                                               radius=(radius_m, radius_deg), rng=rng)
+        trace.append(photometric.pattern_search(scene, best))
+        for index, pose in enumerate(trace):
+            errors[index].append(error(pose, truth))
+
+    table = np.array(landscape)
+    true_s, own_s, random_s = table[:, 0], table[:, 1], table[:, 2:]
+    summary = {"true_above_own_pct": 100.0 * float(np.mean(true_s > own_s)),
+               "true_above_every_random_pct": 100.0 * float(np.mean(true_s > random_s.max(1))),
+               "true_rank_mean": float(np.mean(1 + (random_s > true_s[:, None]).sum(1))),
+               "chance_rank_mean": (args.landscape + 2) / 2.0}
+    rows = []
+    for index, round_errors in enumerate(errors):
+        e = np.array(round_errors)
+        row = {"round": index, **{f"{m:g}m_{d:g}deg": 100.0 * float(np.mean((e[:, 0] < m) & (e[:, 1] < d)))
+                                  for m, d in thresholds},
+               "median_position_m": float(np.median(e[:, 0])), "median_rotation_deg": float(np.median(e[:, 1]))}
+        rows.append(row)
+    print(f"photometric render and compare on {pairs} held-out pairs of {args.workdir} ({config.data.root})")
+    print(f"landscape: true pose above the own camera in {summary['true_above_own_pct']:.1f} %, above all "
+          f"{args.landscape} random cameras as far as the own one in {summary['true_above_every_random_pct']:.1f} %, "
+          f"mean rank {summary['true_rank_mean']:.2f} (chance {summary['chance_rank_mean']:.2f})")
+    print(f"{'round':>5s} | {'0.1m 1deg':>9s} | {'0.25m 2deg':>10s} | {'1m 5deg':>8s} | {'median m':>8s} | {'median deg':>10s}")
+    for row in rows:
+        print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
+              f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
+    result = {"workdir": os.path.abspath(args.workdir), "data_root": config.data.root, "pairs": pairs,
+              "landscape": summary, "rounds": rows, "samples": args.samples, "radius": [radius_m, radius_deg],
+              "pair_errors": [[[round(p, 4), round(r, 3)] for p, r in e] for e in errors],
+              "seconds": time.perf_counter() - start}
+    name = os.path.basename(os.path.normpath(args.workdir))
+    write_results(args.out or os.path.join(REPO, "benchmarks", "results", f"photometric_{name}.json"), result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
