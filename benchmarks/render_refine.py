@@ -11,6 +11,8 @@ the database uses the submap's own camera. Here:
 
   oracle      the camera moved a fraction --blend of the way to the query's true pose: top-1 of the
               in-image points at their true patch (how much a better camera helps the classifier);
+  oracle search (--oracle_search) the pose search (within (2 m, 30 deg) of the own camera) from the
+              classification at each --blend camera: the pose a better camera's classification gives;
   landscape   (--landscape N) the self-consistency score (the "gain" of a camera under the classifier
               run from that camera) at the submap's own camera, halfway, the true pose, and N cameras
               as far from the true pose as the own camera is, in random directions: whether render
@@ -63,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--contrast", action="store_true",
                         help="self-consistency minus the same score with a blank (grey) query image: what the "
                              "camera alone (the view prior, the rendering) makes the classifier predict is removed")
+    parser.add_argument("--oracle_search", action="store_true",
+                        help="also the pose search (within (2 m, 30 deg) of the own camera) from the classification "
+                             "at each --blend camera: how good a pose the classifier from a nearer camera gives")
     parser.add_argument("--data_root", default=None,
                         help="another benchmark (e.g. another seed) in place of the workdir's data.root: the same "
                              "trained model on pairs of a scene it never saw")
@@ -132,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     landscape = []  # per pair: [own, half, true, random...] self-consistency scores
     hits = {b: [0, 0] for b in blends}
     round_errors = [[] for _ in range(args.rounds + 1)]
+    oracle_errors = {}  # --oracle_search: blend -> [(position m, rotation deg)] per pair
     pairs = 0
     for pair in baselines._baseline_pairs(config, args.workdir, step):
         pairs += 1
@@ -145,6 +151,18 @@ def main(argv: list[str] | None = None) -> int:
             best, _ = jax.device_get(classify(*inputs, camera, view_K))
             hits[fraction][0] += int(np.sum(best[pair.inside] == pair.label[pair.inside]))
             hits[fraction][1] += int(pair.inside.sum())
+        if args.oracle_search:  # the pose search from the classification at each oracle camera
+            valid_ = np.flatnonzero(pair.valid)
+            for fraction in blends:
+                camera = np.asarray(blend(pair.view_pose.astype(np.float32), pair.query_pose.astype(np.float32),
+                                          np.float32(fraction)), np.float64)
+                _, log_q = jax.device_get(classify(*inputs, camera.astype(np.float32), view_K))
+                found = pose_search.search_pose(pair.points[valid_], log_q[valid_], pair.query_K, image_hw,
+                                                model.stride, grid_hw, hypotheses=args.hypotheses,
+                                                candidates=args.candidates, seed=pairs, score="gain",
+                                                prior_pose=np.asarray(pair.view_pose, np.float64),
+                                                prior_radius=PRIOR_RADIUS)
+                oracle_errors.setdefault(f"{fraction:g}", []).append(error(found.pose, pair.query_pose))
         if args.landscape:
             valid_ = np.flatnonzero(pair.valid)
             own, truth = np.asarray(pair.view_pose, np.float64), np.asarray(pair.query_pose, np.float64)
@@ -238,6 +256,19 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
               f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
+    oracle_rows = {}
+    for fraction, values in oracle_errors.items():
+        e = np.array(values)
+        oracle_rows[fraction] = {"1m_5deg": 100.0 * float(np.mean((e[:, 0] < 1) & (e[:, 1] < 5))),
+                                 "0.25m_2deg": 100.0 * float(np.mean((e[:, 0] < 0.25) & (e[:, 1] < 2))),
+                                 "within_1m": 100.0 * float(np.mean(e[:, 0] < 1)),
+                                 "within_5deg": 100.0 * float(np.mean(e[:, 1] < 5)),
+                                 "median_position_m": float(np.median(e[:, 0])),
+                                 "median_rotation_deg": float(np.median(e[:, 1]))}
+        row = oracle_rows[fraction]
+        print(f"pose search from the classification at blend {fraction}: (1 m, 5 deg) {row['1m_5deg']:.2f} %, "
+              f"(0.25 m, 2 deg) {row['0.25m_2deg']:.2f} %, within 1 m {row['within_1m']:.1f} %, within 5 deg "
+              f"{row['within_5deg']:.1f} %, median {row['median_position_m']:.2f} m, {row['median_rotation_deg']:.1f} deg")
     if search_rows:
         print(f"random search ({args.search_samples} cameras per round, radius halving from {PRIOR_RADIUS}):")
         for row in search_rows:
@@ -248,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
               "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples,
               "contrast": args.contrast, "data_root": config.data.root, "searches_per_round": args.searches_per_round,
+              "oracle_search": oracle_rows,
               "pair_errors": [[[round(e[0], 4), round(e[1], 3)] for e in errors] for errors in round_errors],
               "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))
