@@ -30,7 +30,6 @@ from ep2p_jax import localize as localize_lib
 from ep2p_jax.data import batching, benchmark
 from ep2p_jax.models.ep2p import EP2PLoc
 
-COVERAGE_SAMPLE_POINTS = batching.COVERAGE_SAMPLE_POINTS  # submap points per coverage test
 COVERAGE_CHUNK = 64  # queries per coverage evaluation (memory 64 x S x 256)
 ABLATIONS = ((("eval.pnp", "epnp_ransac"),), (("eval.ipr", False),), (("eval.registration", True),))
 
@@ -119,16 +118,13 @@ def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndar
 
 
 def coverage_samples(db: database_lib.Database) -> tuple[np.ndarray, np.ndarray]:
-    """(f[S, n, 3] up to COVERAGE_SAMPLE_POINTS of each submap's points, in the frame of the centre
+    """(f[S, n, 3] batching.coverage_sample of each submap's points, in the frame of the centre
     f64[3] of the database's centroids), the points `view_coverage` projects; drawn once per database."""
     rng = np.random.default_rng(0)
     centre = db.centroid.mean(0)  # one float64 frame near the data keeps float32 exact
     samples = []
     for s in range(db.size):
-        kept = db.points[s][db.valid[s]]
-        pick = rng.choice(len(kept), min(len(kept), COVERAGE_SAMPLE_POINTS), replace=False) if len(kept) else []
-        chosen = kept[pick] if len(kept) else np.full((1, 3), 1e9)  # an empty submap covers nothing
-        samples.append(np.resize(chosen, (COVERAGE_SAMPLE_POINTS, 3)) + (db.centroid[s] - centre))
+        samples.append(batching.coverage_sample(db.points[s][db.valid[s]], rng) + (db.centroid[s] - centre))
     return np.stack(samples), centre
 
 

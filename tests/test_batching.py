@@ -258,3 +258,16 @@ def test_own_positive_curriculum_then_the_plain_batches(training_set):
         else:
             np.testing.assert_array_equal(p, plain_p)
     assert replaced > 0
+
+
+def test_coverage_sample_draws_distinct_points_and_repeats_only_when_short():
+    n = batching.COVERAGE_SAMPLE_POINTS
+    rng = np.random.default_rng(0)
+    many = np.arange(3 * (n + 40), dtype=np.float64).reshape(-1, 3)  # distinct rows
+    got = batching.coverage_sample(many, rng)
+    assert got.shape == (n, 3) and len(np.unique(got, axis=0)) == n
+    assert np.isin(got[:, 0], many[:, 0]).all()
+    few = many[:10]
+    got = batching.coverage_sample(few, rng)
+    assert got.shape == (n, 3) and sorted(map(tuple, np.unique(got, axis=0))) == sorted(map(tuple, few))
+    assert (batching.coverage_sample(np.zeros((0, 3)), rng) == 1e9).all()  # projects nowhere: covers nothing

@@ -79,6 +79,16 @@ class Batch(NamedTuple):
     colours: np.ndarray  # f32[B, M, 3]
 
 
+def coverage_sample(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """COVERAGE_SAMPLE_POINTS of a submap's points f[N, 3] drawn without replacement (repeated when it
+    has fewer), the points `view_coverage` projects; an empty submap gives one far point (covers nothing).
+    Training draws them from the submap files, evaluation from the database's kept points."""
+    if len(points) == 0:
+        return np.full((COVERAGE_SAMPLE_POINTS, 3), 1e9)
+    pick = rng.choice(len(points), size=min(COVERAGE_SAMPLE_POINTS, len(points)), replace=False)
+    return np.resize(points[pick], (COVERAGE_SAMPLE_POINTS, 3))
+
+
 def view_coverage(points: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, image_hw, max_depth: float) -> jax.Array:
     """Share of each submap's points inside each query view: f[Q, S] for points f[S, P, 3]."""
     height, width = image_hw
@@ -111,8 +121,7 @@ def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num
         for entry in area_entries:
             points = benchmark.load_submap(entry.pointcloud_path)
             coloured = coloured and os.path.isfile(benchmark.colour_path(entry.pointcloud_path))
-            pick = rng.choice(len(points), size=min(COVERAGE_SAMPLE_POINTS, len(points)), replace=False)
-            samples.append(np.resize(points[pick], (COVERAGE_SAMPLE_POINTS, 3)))
+            samples.append(coverage_sample(points, rng))
             poses.append(entry.pose_cw)
             Ks.append(entry.K)
             sizes.append(_image_hw(entry.image_path))
