@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import learning_baselines as baselines
-    from _results import write_results
+    from _results import error_row, print_rounds, write_results
 
     start = time.perf_counter()
     config = localize_lib.workdir_config(args.workdir)
@@ -58,7 +58,6 @@ def main(argv: list[str] | None = None) -> int:
         with config.unlocked():
             config.data.root = args.data_root
     radius_m, radius_deg = (float(v) for v in args.radius.split(","))
-    thresholds = ((0.1, 1.0), (0.25, 2.0), (1.0, 5.0))
 
     def error(pose, truth):
         return tuple(float(e) for e in geometry.pose_errors(pose, truth))
@@ -88,21 +87,12 @@ def main(argv: list[str] | None = None) -> int:
                "true_above_every_random_pct": 100.0 * float(np.mean(true_s > random_s.max(1))),
                "true_rank_mean": float(np.mean(1 + (random_s > true_s[:, None]).sum(1))),
                "chance_rank_mean": (args.landscape + 2) / 2.0}
-    rows = []
-    for index, round_errors in enumerate(errors):
-        e = np.array(round_errors)
-        row = {"round": index, **{f"{m:g}m_{d:g}deg": 100.0 * float(np.mean((e[:, 0] < m) & (e[:, 1] < d)))
-                                  for m, d in thresholds},
-               "median_position_m": float(np.median(e[:, 0])), "median_rotation_deg": float(np.median(e[:, 1]))}
-        rows.append(row)
+    rows = [error_row(round_errors, round=index) for index, round_errors in enumerate(errors)]
     print(f"photometric render and compare on {pairs} held-out pairs of {args.workdir} ({config.data.root})")
     print(f"landscape: true pose above the own camera in {summary['true_above_own_pct']:.1f} %, above all "
           f"{args.landscape} random cameras as far as the own one in {summary['true_above_every_random_pct']:.1f} %, "
           f"mean rank {summary['true_rank_mean']:.2f} (chance {summary['chance_rank_mean']:.2f})")
-    print(f"{'round':>5s} | {'0.1m 1deg':>9s} | {'0.25m 2deg':>10s} | {'1m 5deg':>8s} | {'median m':>8s} | {'median deg':>10s}")
-    for row in rows:
-        print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
-              f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
+    print_rounds(rows)
     result = {"workdir": os.path.abspath(args.workdir), "data_root": config.data.root, "pairs": pairs,
               "landscape": summary, "rounds": rows, "samples": args.samples, "radius": [radius_m, radius_deg],
               "pair_errors": [[[round(p, 4), round(r, 3)] for p, r in e] for e in errors],

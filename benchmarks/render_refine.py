@@ -77,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from ep2p_jax import compile_cache, geometry, metrics, pose_search
+    from ep2p_jax import compile_cache, geometry, photometric, pose_search
     from ep2p_jax import localize as localize_lib
     from ep2p_jax.models.ep2p import EP2PLoc
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import learning_baselines as baselines
-    from _results import write_results
+    from _results import error_row, print_rounds, write_results
 
     compile_cache.enable_persistent_cache()
     start = time.perf_counter()
@@ -118,20 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         return float(pose_search.pose_scores(pose[None], pair.points[valid], table, pair.query_K, image_hw,
                                              model.stride, grid_hw)[0])
 
-    def perturbed(truth, position_m, rotation_deg, rng):
-        """A camera position_m from truth's centre and rotation_deg from its rotation, random directions."""
-        from scipy.spatial.transform import Rotation
-        axis, step = rng.normal(size=3), rng.normal(size=3)
-        delta = Rotation.from_rotvec(np.deg2rad(rotation_deg) * axis / np.linalg.norm(axis)).as_matrix()
-        R = delta @ truth[:3, :3]
-        centre = -truth[:3, :3].T @ truth[:3, 3] + position_m * step / np.linalg.norm(step)
-        pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = R, -R @ centre
-        return pose
-
     def around(pose, most_m, most_deg, rng):
         """A camera up to most_m / most_deg from pose (uniform magnitudes, random directions)."""
-        return perturbed(pose, most_m * rng.uniform(), most_deg * rng.uniform(), rng)
+        return photometric.perturbed(pose, most_m * rng.uniform(), most_deg * rng.uniform(), rng)
 
     search_errors = [[] for _ in range(args.search_rounds + 1)]
     landscape = []  # per pair: [own, half, true, random...] self-consistency scores
@@ -169,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
             half = np.asarray(blend(own.astype(np.float32), truth.astype(np.float32), np.float32(0.5)), np.float64)
             position_m, rotation_deg = error(own, truth)
             rng = np.random.default_rng(pairs)
-            cameras = [own, half, truth] + [perturbed(truth, position_m, rotation_deg, rng)
+            cameras = [own, half, truth] + [photometric.perturbed(truth, position_m, rotation_deg, rng)
                                             for _ in range(args.landscape)]
             landscape.append([self_score(c, pair, valid_, jax.device_get(classify(*inputs, c.astype(np.float32), view_K))[1])
                               for c in cameras])
@@ -233,17 +222,8 @@ def main(argv: list[str] | None = None) -> int:
                    "true_rank_mean": float(np.mean(1 + (random_s > true_s[:, None]).sum(1))),
                    "chance_rank_mean": (args.landscape + 2) / 2.0, "random_cameras": args.landscape,
                    "scores": table_.tolist()}
-    rows = []
-    for index, errors in enumerate(round_errors):
-        position, rotation = (np.array(e, float) for e in zip(*errors))
-        rows.append({"round": index, **metrics.localization_recall(position, rotation),
-                     "median_position_m": float(np.median(position)), "median_rotation_deg": float(np.median(rotation))})
-    search_rows = []
-    for index, errors in enumerate(search_errors if args.search_rounds else []):
-        position, rotation = (np.array(e, float) for e in zip(*errors))
-        search_rows.append({"round": index, **metrics.localization_recall(position, rotation),
-                            "median_position_m": float(np.median(position)),
-                            "median_rotation_deg": float(np.median(rotation))})
+    rows = [error_row(errors, round=index) for index, errors in enumerate(round_errors)]
+    search_rows = [error_row(errors, round=index) for index, errors in enumerate(search_errors if args.search_rounds else [])]
     print(f"render-and-compare on {pairs} held-out pairs of {args.workdir} (step {step})")
     print("oracle camera (fraction of the way to the true pose) -> top-1 in image: "
           + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle.items()))
@@ -252,28 +232,17 @@ def main(argv: list[str] | None = None) -> int:
               f"{summary['half_above_own_pct']:.1f} %, true > all {args.landscape} random cameras as far as the own one "
               f"{summary['true_above_every_random_pct']:.1f} % (own > all: {summary['own_above_every_random_pct']:.1f} %), "
               f"true's mean rank {summary['true_rank_mean']:.2f} (chance {summary['chance_rank_mean']:.2f})")
-    print(f"{'round':>5s} | {'0.1m 1deg':>9s} | {'0.25m 2deg':>10s} | {'1m 5deg':>8s} | {'median m':>8s} | {'median deg':>10s}")
-    for row in rows:
-        print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
-              f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
+    print_rounds(rows)
     oracle_rows = {}
     for fraction, values in oracle_errors.items():
-        e = np.array(values)
-        oracle_rows[fraction] = {"1m_5deg": 100.0 * float(np.mean((e[:, 0] < 1) & (e[:, 1] < 5))),
-                                 "0.25m_2deg": 100.0 * float(np.mean((e[:, 0] < 0.25) & (e[:, 1] < 2))),
-                                 "within_1m": 100.0 * float(np.mean(e[:, 0] < 1)),
-                                 "within_5deg": 100.0 * float(np.mean(e[:, 1] < 5)),
-                                 "median_position_m": float(np.median(e[:, 0])),
-                                 "median_rotation_deg": float(np.median(e[:, 1]))}
+        oracle_rows[fraction] = error_row(values)
         row = oracle_rows[fraction]
         print(f"pose search from the classification at blend {fraction}: (1 m, 5 deg) {row['1m_5deg']:.2f} %, "
               f"(0.25 m, 2 deg) {row['0.25m_2deg']:.2f} %, within 1 m {row['within_1m']:.1f} %, within 5 deg "
               f"{row['within_5deg']:.1f} %, median {row['median_position_m']:.2f} m, {row['median_rotation_deg']:.1f} deg")
     if search_rows:
         print(f"random search ({args.search_samples} cameras per round, radius halving from {PRIOR_RADIUS}):")
-        for row in search_rows:
-            print(f"{row['round']:5d} | {row['0.1m_1deg']:9.2f} | {row['0.25m_2deg']:10.2f} | {row['1m_5deg']:8.2f} | "
-                  f"{row['median_position_m']:8.2f} | {row['median_rotation_deg']:10.2f}")
+        print_rounds(search_rows)
     result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "oracle_top1_in_image": oracle,
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,

@@ -206,24 +206,23 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     rounds = int(config.eval.refine_rounds)
     if rounds == 0 or reclassify is None or not np.all(np.isfinite(pose)):
         return pose, inliers
-    current = None
+    log_prob = reclassify(pose)  # the classification from the current estimate, carried over rounds
+    current = _self_score(config, pose, points, valid, log_prob, K)
     for index in range(rounds):
-        log_prob = reclassify(pose)
-        if current is None:
-            current = _self_score(config, pose, points, valid, log_prob, K)
         radius = tuple(r * REFINE_SHRINK ** index for r in REFINE_RADIUS)
-        best = None  # the most self-consistent of this round's searches: (score, pose, inliers)
+        best = None  # the most self-consistent of this round's searches: (score, pose, inliers, log_prob)
         for attempt in range(int(config.eval.refine_searches)):
             found, _, found_inliers = _search(config, points, valid, log_prob, K, k,
                                               seed=index + 1 + REFINE_SEED_STRIDE * attempt, prior_pose=pose,
                                               prior_radius=radius)
             if not np.all(np.isfinite(found)):
                 continue
-            score = _self_score(config, found, points, valid, reclassify(found), K)
+            found_log_prob = reclassify(found)
+            score = _self_score(config, found, points, valid, found_log_prob, K)
             if best is None or score > best[0]:
-                best = (score, found, found_inliers)
+                best = (score, found, found_inliers, found_log_prob)
         if best is not None and best[0] > current:
-            current, pose, inliers = best
+            current, pose, inliers, log_prob = best
     return pose, inliers
 
 

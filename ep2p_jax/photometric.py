@@ -70,19 +70,30 @@ def correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float(values.mean())
 
 
+def _rotation(rotation_vector_deg: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula in float64 on the host (geometry.so3_exp is the jitted float32 one)."""
+    angle = np.linalg.norm(rotation_vector_deg)
+    if angle == 0:
+        return np.eye(3)
+    axis = rotation_vector_deg / angle
+    cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    theta = np.deg2rad(angle)
+    return np.eye(3) + np.sin(theta) * cross + (1.0 - np.cos(theta)) * cross @ cross
+
+
+def _camera(rotation: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """T_cw of a camera with world->camera `rotation` at `centre`."""
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, -rotation @ centre
+    return out
+
+
 def perturbed(pose: np.ndarray, position_m: float, rotation_deg: float, rng: np.random.Generator) -> np.ndarray:
     """The camera `pose` (T_cw) with its centre moved position_m and its rotation turned rotation_deg,
     in random directions."""
     axis, step = rng.normal(size=3), rng.normal(size=3)
-    angle = np.deg2rad(rotation_deg)
-    axis = axis / np.linalg.norm(axis)
-    cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    delta = np.eye(3) + np.sin(angle) * cross + (1.0 - np.cos(angle)) * cross @ cross  # Rodrigues
-    rotation = delta @ pose[:3, :3]
-    centre = -pose[:3, :3].T @ pose[:3, 3] + position_m * step / np.linalg.norm(step)
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = rotation, -rotation @ centre
-    return out
+    rotation = _rotation(rotation_deg * axis / np.linalg.norm(axis)) @ pose[:3, :3]
+    return _camera(rotation, -pose[:3, :3].T @ pose[:3, 3] + position_m * step / np.linalg.norm(step))
 
 
 def local_search(scene: Scene, start: np.ndarray, *, rounds: int, samples: int, radius: tuple[float, float],
@@ -106,18 +117,8 @@ def local_search(scene: Scene, start: np.ndarray, *, rounds: int, samples: int, 
 
 def moved(pose: np.ndarray, rotation_vector_deg: np.ndarray, shift_m: np.ndarray) -> np.ndarray:
     """`pose` (T_cw) turned by a rotation vector (deg, world axes) about its centre and its centre shifted."""
-    angle = np.linalg.norm(rotation_vector_deg)
-    delta = np.eye(3)
-    if angle > 0:
-        axis = rotation_vector_deg / angle
-        cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-        theta = np.deg2rad(angle)
-        delta = np.eye(3) + np.sin(theta) * cross + (1.0 - np.cos(theta)) * cross @ cross
-    rotation = pose[:3, :3] @ delta.T  # turned about the camera centre: R_new = R delta^T (world axes)
-    centre = -pose[:3, :3].T @ pose[:3, 3] + shift_m
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = rotation, -rotation @ centre
-    return out
+    rotation = pose[:3, :3] @ _rotation(rotation_vector_deg).T  # turned about the centre: R delta^T (world axes)
+    return _camera(rotation, -pose[:3, :3].T @ pose[:3, 3] + shift_m)
 
 
 def pattern_search(scene: Scene, start: np.ndarray, *, step: tuple[float, float] = (0.25, 4.0),

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from typing import Any
 
@@ -35,8 +36,7 @@ class TrainState:
     step: jax.Array  # int32: updates applied (or skipped as non-finite) so far
 
     def checkpoint_tree(self) -> dict:
-        return {"kl_norm_ema": self.kl_norm_ema, "opt_state": self.opt_state, "params": self.params,
-                "step": self.step}
+        return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
 
     @classmethod
     def from_checkpoint_tree(cls, tree: dict) -> "TrainState":
