@@ -5,7 +5,7 @@ import os
 import pytest
 
 from ep2p_jax import config as config_lib
-from ep2p_jax import train
+from ep2p_jax import main_job, train
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -86,7 +86,7 @@ def test_validate_accepts_every_shipped_config_and_rejects_it_broken():
 
 def test_train_command_reports_a_bad_value_in_one_line_before_anything(tmp_path, capsys):
     workdir = tmp_path / "run"
-    code = train.main([os.path.join(REPO, "experiments", "tiny.py"), "--workdir", str(workdir),
+    code = main_job.main([os.path.join(REPO, "experiments", "tiny.py"), "--workdir", str(workdir),
                        "--config.train.log_every=0"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err == ["error: config.train.log_every = 0: expected an integer >= 1"]

@@ -10,7 +10,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from ep2p_jax import config as config_lib, train
+from ep2p_jax import config as config_lib, main_job, train
 from conftest import REPO, tiny_config
 
 
@@ -29,7 +29,7 @@ def _train_command(tiny_benchmark, workdir, *overrides):
 def test_incompatible_resume_names_the_keys_and_keeps_config_json(tiny_benchmark, reference_run, tmp_path, capsys):
     workdir = _copy_run(reference_run, tmp_path)
     before = (workdir / "config.json").read_bytes()
-    code = train.main(_train_command(tiny_benchmark, workdir, "--config.train.num_steps=9",
+    code = main_job.main(_train_command(tiny_benchmark, workdir, "--config.train.num_steps=9",
                                      "--config.model.descriptor_dim=16"))
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and err[0].startswith("error: checkpoint 6 ")
@@ -40,7 +40,7 @@ def test_incompatible_resume_names_the_keys_and_keeps_config_json(tiny_benchmark
 def test_num_steps_below_the_latest_checkpoint_is_refused(tiny_benchmark, reference_run, tmp_path, capsys):
     workdir = _copy_run(reference_run, tmp_path)
     before = (workdir / "config.json").read_bytes()
-    code = train.main(_train_command(tiny_benchmark, workdir, "--config.train.num_steps=4"))
+    code = main_job.main(_train_command(tiny_benchmark, workdir, "--config.train.num_steps=4"))
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err == [f"error: {workdir} holds a checkpoint at step 6, beyond train.num_steps = 4: pass "
                                  f"--config.train.num_steps=6 or more to continue it, or another --workdir "
@@ -103,7 +103,7 @@ def test_config_file_and_override_errors_are_one_line(tmp_path, capsys, name, te
     path = os.path.join(REPO, "experiments", name) if text is None else str(tmp_path / name)
     if text is not None:
         (tmp_path / name).write_text(text)
-    code = train.main([path, "--workdir", str(tmp_path / "run")] + ([override] if override else []))
+    code = main_job.main([path, "--workdir", str(tmp_path / "run")] + ([override] if override else []))
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and err[0].startswith("error: ") and message in err[0]
     assert not (tmp_path / "run").exists()
@@ -116,7 +116,8 @@ def test_an_integral_float_for_an_int_key_is_accepted():
 
 def test_read_side_modules_do_not_import_the_trainer():
     """One-way imports (issue #16): evaluation, localization and the database read a workdir through
-    checkpoints / train_state / data.areas, never through train (which imports evaluate for its hook)."""
+    checkpoints / train_state / data.areas, never through train; train never imports evaluate (the
+    main job, main_job.py, imports both)."""
     import subprocess
     import sys
 
@@ -124,6 +125,56 @@ def test_read_side_modules_do_not_import_the_trainer():
             "ep2p_jax.train_state, ep2p_jax.data.areas; print('ep2p_jax.train' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+    code = "import sys; import ep2p_jax.train; print('ep2p_jax.evaluate' in sys.modules, 'ep2p_jax.main_job' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False False"
+
+
+def _package_imports() -> dict[str, set[str]]:
+    """module -> the project modules it imports anywhere in its file (inside functions included)."""
+    import ast
+
+    files = {}
+    for package in ("ep2p_jax", "data_prep"):
+        for directory, _, names in os.walk(os.path.join(REPO, package)):
+            for name in names:
+                if name.endswith(".py"):
+                    path = os.path.join(directory, name)
+                    module = os.path.relpath(path, REPO)[:-3].replace(os.sep, ".")
+                    files[module.removesuffix(".__init__")] = path
+    graph = {}
+    for module, path in files.items():
+        found = set()
+        for node in ast.walk(ast.parse(open(path, encoding="utf-8").read())):
+            if isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module)
+                found.update(f"{node.module}.{alias.name}" for alias in node.names)
+        # a package's own __init__ is imported by every submodule; it holds no imports of its own here
+        graph[module] = {m for m in found if m in files and m != module and m not in ("ep2p_jax", "data_prep")}
+    return graph
+
+
+def test_the_project_has_no_import_cycle_counting_imports_inside_functions():
+    graph = _package_imports()
+    assert "ep2p_jax.evaluate" in graph["ep2p_jax.main_job"] and "ep2p_jax.train" in graph["ep2p_jax.main_job"]
+    assert "ep2p_jax.evaluate" not in graph["ep2p_jax.train"]  # the reader can fail: it sees real edges
+    state, cycles = {}, []
+
+    def visit(module, path):
+        state[module] = "open"
+        for dep in sorted(graph[module]):
+            if state.get(dep) == "open":
+                cycles.append(" -> ".join(path[path.index(dep):] + [dep]))
+            elif dep not in state:
+                visit(dep, path + [dep])
+        state[module] = "done"
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [module])
+    assert cycles == []
 
 
 def test_evaluate_names_a_torn_config_json_instead_of_a_json_traceback(tmp_path):

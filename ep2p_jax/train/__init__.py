@@ -1,21 +1,18 @@
-"""`python -m ep2p_jax.train CONFIG [--workdir DIR] [--config.KEY=VALUE ...]`: train EP2P-Loc.
+"""Training: the train step, the loop, checkpoints on SIGTERM. The command `python -m ep2p_jax.train
+CONFIG` is `ep2p_jax.main_job` (train, then evaluate when the config asks), run by train/__main__.py.
 
-Writes DIR/config.json (resolved), DIR/metrics.jsonl, DIR/checkpoints/<step>/ (orbax) and
+`train(config, workdir)` writes DIR/config.json (resolved), DIR/metrics.jsonl, DIR/checkpoints/<step>/ (orbax) and
 DIR/loss_curves.png; resumes automatically from the latest checkpoint in DIR.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
-import json
 import os
-import signal
 import sys
 import threading
 import time
-import traceback
 from typing import Any
 
 import jax
@@ -28,7 +25,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
-from ep2p_jax import compile_cache, compiled
+from ep2p_jax import compiled
 from ep2p_jax import distributed
 from ep2p_jax.checkpoints import (CheckpointMismatchError, MetricsLog, WorkdirBusyError, checkpoint_manager,  # noqa: F401
                                   config_difference, read_metrics, restore_latest, save_state, workdir_lock)
@@ -336,8 +333,8 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
             bar.update(1)
             if saves:
                 save_state(manager, done, state)
-            if distributed.any_process(_TERMINATE.is_set()):  # processes stop at the same step
-                raise _Terminated("SIGTERM")
+            if distributed.any_process(TERMINATE.is_set()):  # processes stop at the same step
+                raise Terminated("SIGTERM")
     except KeyboardInterrupt:
         completed = int(jax.device_get(state.step))
         if manager.latest_step() != completed:
@@ -363,79 +360,14 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
     return last
 
 
-def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
-    parser = argparse.ArgumentParser(
-        prog="python -m ep2p_jax.train", description="Train EP2P-Loc from a config file.",
-        epilog="Override any config key with --config.KEY=VALUE, e.g. --config.train.num_steps=3")
-    parser.add_argument("config", help="config file defining get_config(), e.g. experiments/synthetic.py")
-    parser.add_argument("--workdir", default=None, help="output directory (default: runs/<config name>)")
-    args, rest = parser.parse_known_args(argv)
-    unknown = [a for a in rest if not a.startswith(config_lib.OVERRIDE_PREFIX)]
-    if unknown:
-        parser.error(f"unrecognised arguments: {' '.join(unknown)}")
-    return args, rest
-
-
-class _Terminated(KeyboardInterrupt):
+class Terminated(KeyboardInterrupt):
     """SIGTERM (what schedulers send) handled like Ctrl-C: checkpoint, then exit 143."""
 
 
 # Set by SIGTERM; the loop stops at the next step boundary (raising inside a step could catch the
 # state between its donation and the new one, leaving nothing to save).
-_TERMINATE = threading.Event()
+TERMINATE = threading.Event()
 
 
-def _request_termination(signum, frame):
-    _TERMINATE.set()
-
-
-def main(argv: list[str] | None = None) -> int:
-    _TERMINATE.clear()
-    signal.signal(signal.SIGTERM, _request_termination)
-    args, overrides = parse_args(sys.argv[1:] if argv is None else argv)
-    compile_cache.enable_persistent_cache()
-    workdir = args.workdir or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
-    if distributed.launched_multiprocess():  # Ctrl-C reaches each process at another moment: stop
-        signal.signal(signal.SIGINT, _request_termination)  # them all at one step boundary instead
-    try:
-        config = config_lib.apply_overrides(config_lib.load_config_file(args.config), overrides)
-        last = train(config, workdir)
-    except Exception as error:
-        if distributed.is_lost_peer(error) and not isinstance(error, distributed.ProcessLostError):
-            error = distributed.lost_peer_error(error, "")  # outside the loop: at start, at a barrier
-        if not isinstance(error, (NonFiniteLossError, ValueError, FileNotFoundError, distributed.ProcessLostError)):
-            if not distributed.is_multiprocess():
-                raise
-            traceback.print_exc()  # and no shutdown barrier, which would wait for the others
-            distributed.exit_now(1)
-        if os.environ.get("EP2P_JAX_TRACEBACK") == "1":  # the full traceback when asked for
-            raise
-        print(f"error: {error}", file=sys.stderr)  # bad config or data, a lost process: one line
-        return _exit_code(1)
-    except _Terminated:
-        return _exit_code(143)
-    except KeyboardInterrupt:
-        return _exit_code(130)
-    if not distributed.is_primary():
-        return 0
-    print(json.dumps({"workdir": workdir, **last}, indent=2))
-    if config.eval.after_training:  # the main job: database, evaluation, results table
-        if distributed.is_multiprocess():
-            print(f"note: evaluation runs in one process: python -m ep2p_jax.evaluate {args.config} --workdir "
-                  f"{workdir}", file=sys.stderr)
-            return 0
-        from ep2p_jax import evaluate
-
-        evaluate.after_training(config, workdir)
-    return 0
-
-
-def _exit_code(code: int) -> int:
-    """code; a multi-process run exits at once (`distributed.exit_now`)."""
-    if distributed.is_multiprocess():
-        distributed.exit_now(code)
-    return code
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def request_termination(signum, frame):
+    TERMINATE.set()
