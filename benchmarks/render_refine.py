@@ -10,7 +10,9 @@ submap from a camera (`model.point.view_*`: the rendered view, the view prior, t
 the database uses the submap's own camera. Here:
 
   oracle      the camera moved a fraction --blend of the way to the query's true pose: top-1 of the
-              in-image points at their true patch (how much a better camera helps the classifier);
+              in-image points at their true patch (how much a better camera helps the classifier),
+              and the same at 16 px cells (a finer grid's patch counted right when it lies in the
+              true patch's 16 x 16 px cell: comparable across grids; = top-1 at a 16 px stride);
   oracle search (--oracle_search) the pose search (within (2 m, 30 deg) of the own camera) from the
               classification at each --blend camera: the pose a better camera's classification gives;
   landscape   (--landscape N) the self-consistency score (the "gain" of a camera under the classifier
@@ -40,6 +42,7 @@ import numpy as np
 
 REPO = os.path.dirname(os.path.abspath(os.path.dirname(__file__)))
 PRIOR_RADIUS = (2.0, 30.0)  # a round's pose stays within this of the previous estimate (m, deg)
+COMPARISON_CELL_PX = 16  # the oracle's grid-independent top-1 counts a patch right inside this cell size
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,7 +127,13 @@ def main(argv: list[str] | None = None) -> int:
 
     search_errors = [[] for _ in range(args.search_rounds + 1)]
     landscape = []  # per pair: [own, half, true, random...] self-consistency scores
-    hits = {b: [0, 0] for b in blends}
+    hits = {b: [0, 0, 0] for b in blends}  # right patch, right 16 px cell, in-image points
+
+    def cell16(label):
+        """patch label (1 + row-major index on grid_hw) -> its 16 x 16 px cell (row-major, 16 px stride)."""
+        per = max(1, COMPARISON_CELL_PX // model.stride)
+        row, col = (label - 1) // grid_hw[1], (label - 1) % grid_hw[1]
+        return (row // per) * -(-grid_hw[1] // per) + col // per
     round_errors = [[] for _ in range(args.rounds + 1)]
     oracle_errors = {}  # --oracle_search: blend -> [(position m, rotation deg)] per pair
     pairs = 0
@@ -139,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
                                       np.float32(fraction)))
             best, _ = jax.device_get(classify(*inputs, camera, view_K))
             hits[fraction][0] += int(np.sum(best[pair.inside] == pair.label[pair.inside]))
-            hits[fraction][1] += int(pair.inside.sum())
+            hits[fraction][1] += int(np.sum(cell16(best[pair.inside]) == cell16(pair.label[pair.inside])))
+            hits[fraction][2] += int(pair.inside.sum())
         if args.oracle_search:  # the pose search from the classification at each oracle camera
             valid_ = np.flatnonzero(pair.valid)
             for fraction in blends:
@@ -210,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
                         estimate, current_score = found.pose, found_score
             round_errors[round_index + 1].append(error(estimate, pair.query_pose))
 
-    oracle = {f"{b:g}": 100.0 * h[0] / max(h[1], 1) for b, h in hits.items()}
+    oracle = {f"{b:g}": 100.0 * h[0] / max(h[2], 1) for b, h in hits.items()}
+    oracle_16px = {f"{b:g}": 100.0 * h[1] / max(h[2], 1) for b, h in hits.items()}
     summary = None
     if landscape:
         table_ = np.array(landscape)
@@ -226,7 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     search_rows = [error_row(errors, round=index) for index, errors in enumerate(search_errors if args.search_rounds else [])]
     print(f"render-and-compare on {pairs} held-out pairs of {args.workdir} (step {step})")
     print("oracle camera (fraction of the way to the true pose) -> top-1 in image: "
-          + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle.items()))
+          + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle.items())
+          + f" (patches of {model.stride} px; at 16 px cells: " + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle_16px.items()) + ")")
     if summary:
         print(f"self-consistency: true > own camera {summary['true_above_own_pct']:.1f} %, halfway > own "
               f"{summary['half_above_own_pct']:.1f} %, true > all {args.landscape} random cameras as far as the own one "
@@ -244,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"random search ({args.search_samples} cameras per round, radius halving from {PRIOR_RADIUS}):")
         print_rounds(search_rows)
     result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "oracle_top1_in_image": oracle,
+              "oracle_top1_in_image_16px_cells": oracle_16px, "patch_px": model.stride,
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
               "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples,
