@@ -2,6 +2,7 @@
 exactly the results.json keys of docs/design.md section 8; the registration variant side by side."""
 
 import csv
+import os
 import json
 import types
 
@@ -12,7 +13,7 @@ import pytest
 from ep2p_jax import config as config_lib, evaluate, metrics
 from ep2p_jax.data import areas, batching, benchmark
 from _eval_helpers import copy_workdir
-from conftest import tiny_config
+from conftest import REPO, tiny_config
 
 RESULT_KEYS = {"recall", "per_area", "position_err_m", "rotation_err_deg", "global_recall_at_k", "patch_accuracy",
                "pixel_accuracy", "inliers_mean", "points_mean", "runtime_s", "num_queries"}
@@ -187,3 +188,23 @@ def test_pair_statistics_hand_case():
     assert stats["top1"] == 1 and stats["topk"] == 2
     # p_out: row 0 ~0.04, row 1 ~0.03, row 2 ~0.98, row 3 ~0.23: in-image points rank first
     assert stats["auc"] == 1.0
+
+
+def test_the_train_command_evaluates_after_training(evaluated, reference_run, tiny_benchmark, tmp_path, capsys):
+    """`python -m ep2p_jax.train CONFIG` with eval.after_training (main_job.main): training is already done
+    in this copy of the reference run, so the command goes straight to the evaluation, whose results are
+    the evaluate command's on the same workdir."""
+    from ep2p_jax import main_job
+
+    _, _, expected = evaluated
+    workdir = copy_workdir(reference_run, tmp_path / "run")
+    code = main_job.main([os.path.join(REPO, "experiments", "tiny.py"), "--workdir", str(workdir),
+                          f"--config.data.root={tiny_benchmark}", "--config.data.synthetic_preset=",
+                          "--config.train.num_devices=1", "--config.train.checkpoint_every=3",
+                          "--config.train.num_steps=6", "--config.eval.after_training=True"])
+    out = capsys.readouterr().out
+    assert code == 0 and f'"workdir": "{workdir}"' in out
+    results = json.loads((workdir / "eval" / "results.json").read_text())
+    for key in ("recall", "patch_accuracy", "pixel_accuracy", "global_recall_at_k", "num_queries"):
+        assert results[key] == metrics.jsonable(expected)[key], key
+    assert "Visual localization (paper table 1)" in (workdir / "eval" / "results.md").read_text()
