@@ -76,12 +76,43 @@ def test_validate_names_the_bad_key(override, key):
 
 
 def test_validate_accepts_every_shipped_config_and_rejects_it_broken():
-    for name in ("tiny", "synthetic", "fold1", "fold2", "fold3", "kitti"):
+    for name in ("tiny", "synthetic", "synthetic_view", "fold1", "fold2", "fold3", "kitti"):
         config = load(name)
         config_lib.validate(config)  # raises on a bad value
         config.train.batch_size = 0
         with pytest.raises(ValueError, match="train.batch_size"):
             config_lib.validate(config)
+
+
+def _flat(config, prefix=""):
+    out = {}
+    for key, value in config.items():
+        if hasattr(value, "items"):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
+    """experiments/synthetic_view.py changes the model, the loss and the solver, never the
+    benchmark protocol (areas, splits, visible distance, batch, steps) it shares with synthetic.py."""
+    base, view = _flat(load("synthetic")), _flat(load("synthetic_view"))
+    assert base.keys() == view.keys()
+    changed = {key for key in base if base[key] != view[key]}
+    assert changed == {
+        "data.root", "data.synthetic_preset",
+        "model.point.colour_features", "model.point.view_features", "model.point.view_image",
+        "model.point.view_prior", "model.point.layers", "model.point.first_kernel_size",
+        "model.heads.visibility_hidden", "model.heads.classifier_hidden",
+        "model.image.depths", "model.image.num_heads", "model.image.window",
+        "loss.patch_loss", "loss.render_pose_blend", "loss.pixel_start_step", "loss.kl_start_step",
+        "train.learning_rate", "eval.pnp", "eval.refine_rounds"}
+    assert view["data.synthetic_preset"] == "textured" and view["eval.pnp"] == "likelihood"
+    from ep2p_jax.models.ep2p import EP2PLoc
+
+    model = EP2PLoc(load("synthetic_view").model)
+    assert model.patch_grid(tuple(view["model.image_hw"])) == (16, 16)  # 8 px patches
 
 
 def test_train_command_reports_a_bad_value_in_one_line_before_anything(tmp_path, capsys):

@@ -1,0 +1,59 @@
+"""The embedded benchmark with the levers that localize: colours, the database view, a finer grid.
+
+    python -m ep2p_jax.train experiments/synthetic_view.py --workdir runs/synthetic_view
+
+Generates the `textured` synthetic benchmark in data/synthetic_textured when it is missing (the
+`default` preset's scenes with textured materials; ~4 minutes on a 2-core CPU), trains, then
+localizes the unseen area's queries and prints the results table (`eval.after_training`).
+Against experiments/synthetic.py (the paper's geometry-only input) this model reads what the map
+also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
+- the points' colours (`model.point.colour_features`) and where each point lies in its submap's
+  database view (`view_features`), the submap rendered into that view through the image encoder
+  (`view_image`) and a prior from its place there (`view_prior`);
+- training cameras between the database view and the query's (`loss.render_pose_blend`), the
+  factorised visibility loss and head (`loss.patch_loss`, `heads.visibility_hidden`);
+- 16 x 16 patches of 8 px (two Swin stages) instead of 8 x 8 of 16 px, with the cheaper step that
+  pays for them (one FPT block per level, a 3^3 first kernel, classifier hidden width 16);
+- localization by the pose search over the patch distributions with render-and-compare rounds
+  (`eval.pnp=likelihood`, `eval.refine_rounds`), the only solver these distributions localize with.
+The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
+did not move localization (docs/probes.md, session 7).
+"""
+
+import os
+
+from ep2p_jax import config as config_lib
+
+
+def get_config():
+    # experiments/synthetic.py's settings (benchmark protocol, budgets, schedule shape), then the levers
+    config = config_lib.load_config_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "synthetic.py"))
+    config.data.root = "data/synthetic_textured"
+    config.data.synthetic_preset = "textured"
+
+    point, heads, image = config.model.point, config.model.heads, config.model.image
+    point.colour_features = True
+    point.view_features = True
+    point.view_image = True
+    point.view_prior = True
+    point.layers = (1, 0, 0, 1, 0, 0, 0, 1)
+    point.first_kernel_size = 3
+    heads.visibility_hidden = 64
+    heads.classifier_hidden = (16,)
+    image.depths = (2, 6)
+    image.num_heads = (2, 4)
+    image.window = 16
+
+    config.loss.patch_loss = "factorised"
+    config.loss.render_pose_blend = 1.0
+    config.loss.pixel_start_step = 100_000
+    config.loss.kl_start_step = 100_000
+
+    # synthetic.py's 600 steps (warm-up 50, lr / 10 at 450) at the learning rate these levers were
+    # measured with (3e-4 learned ~1.2 points slower at 500 steps: docs/probes.md)
+    config.train.learning_rate = 1e-3
+
+    config.eval.pnp = "likelihood"
+    config.eval.refine_rounds = 2
+    config.eval.refine_searches = 1
+    return config
