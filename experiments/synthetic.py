@@ -1,4 +1,7 @@
-"""The embedded default: EP2P-Loc on the synthetic indoor benchmark (no download).
+"""EP2P-Loc with the paper's geometry-only input on the synthetic indoor benchmark (no download).
+
+The benchmark protocol (areas, splits, visible distance, budgets, schedule) that the main job,
+experiments/synthetic_view.py, starts from; this file is the geometry-only reference beside it.
 
     python -m ep2p_jax.train experiments/synthetic.py --workdir runs/synthetic
 
