@@ -3,7 +3,7 @@
     python -m ep2p_jax.train experiments/synthetic_view.py --workdir runs/synthetic_view
 
 Generates the `textured` synthetic benchmark in data/synthetic_textured when it is missing (the
-`default` preset's scenes with textured materials; ~4 minutes on a 2-core CPU), trains, then
+`default` preset's scenes with textured materials; 1-4 minutes on a 2-core CPU), trains, then
 localizes the unseen area's queries and prints the results table (`eval.after_training`).
 Against experiments/synthetic.py (the paper's geometry-only input) this model reads what the map
 also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
@@ -50,7 +50,7 @@ def get_config():
     config.loss.kl_start_step = 100_000
 
     # synthetic.py's 600 steps (warm-up 50, lr / 10 at 450) at the learning rate these levers were
-    # measured with (3e-4 learned ~1.2 points slower at 500 steps: docs/probes.md)
+    # measured with (docs/probes.md)
     config.train.learning_rate = 1e-3
 
     config.eval.pnp = "likelihood"

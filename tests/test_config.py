@@ -84,23 +84,11 @@ def test_validate_accepts_every_shipped_config_and_rejects_it_broken():
             config_lib.validate(config)
 
 
-def _flat(config, prefix=""):
-    out = {}
-    for key, value in config.items():
-        if hasattr(value, "items"):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
     """experiments/synthetic_view.py changes the model, the loss and the solver, never the
     benchmark protocol (areas, splits, visible distance, batch, steps) it shares with synthetic.py."""
-    base, view = _flat(load("synthetic")), _flat(load("synthetic_view"))
-    assert base.keys() == view.keys()
-    changed = {key for key in base if base[key] != view[key]}
-    assert changed == {
+    base, view = load("synthetic").to_dict(), load("synthetic_view").to_dict()
+    assert set(config_lib.differing_keys(base, view)) == {
         "data.root", "data.synthetic_preset",
         "model.point.colour_features", "model.point.view_features", "model.point.view_image",
         "model.point.view_prior", "model.point.layers", "model.point.first_kernel_size",
@@ -108,11 +96,11 @@ def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
         "model.image.depths", "model.image.num_heads", "model.image.window",
         "loss.patch_loss", "loss.render_pose_blend", "loss.pixel_start_step", "loss.kl_start_step",
         "train.learning_rate", "eval.pnp", "eval.refine_rounds"}
-    assert view["data.synthetic_preset"] == "textured" and view["eval.pnp"] == "likelihood"
+    assert view["data"]["synthetic_preset"] == "textured" and view["eval"]["pnp"] == "likelihood"
     from ep2p_jax.models.ep2p import EP2PLoc
 
     model = EP2PLoc(load("synthetic_view").model)
-    assert model.patch_grid(tuple(view["model.image_hw"])) == (16, 16)  # 8 px patches
+    assert model.patch_grid(tuple(view["model"]["image_hw"])) == (16, 16)  # 8 px patches
 
 
 def test_train_command_reports_a_bad_value_in_one_line_before_anything(tmp_path, capsys):
