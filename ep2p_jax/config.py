@@ -171,6 +171,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(config.eval.search_score in ("gain", "likelihood"), "eval.search_score", "'gain' or 'likelihood'")
     need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
     need(int(config.eval.refine_searches) >= 1, "eval.refine_searches", "an integer >= 1")
+    need(int(config.eval.start_views) >= 0, "eval.start_views", "an integer >= 0 (0 = off)")
     need(config.eval.ransac_threshold_px > 0, "eval.ransac_threshold_px", "> 0 pixels")
     point = config.model.point
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
@@ -317,6 +318,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.search_score = "gain"  # eval.pnp=likelihood: 'gain' | 'likelihood' (pose_search.SCORES)
     config.eval.refine_rounds = 0  # eval.pnp=likelihood: render-and-compare rounds (localize.likelihood_pose)
     config.eval.refine_searches = 1  # eval.refine_rounds: pose searches per round, the most self-consistent kept
+    # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and
+    # this many database cameras near the retrieved ones (localize.start_view_poses); 0 = the search's pose
+    config.eval.start_views = 0
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

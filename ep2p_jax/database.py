@@ -83,14 +83,18 @@ class DatabaseArrays(NamedTuple):
     view_grid: jax.Array  # f16[S, P, C] (P = 0 unless model.point.view_cross_layers > 0)
     view_uv: jax.Array  # f32[S, B, 2] (B = 0 likewise)
     colours: jax.Array  # f16[S, B, 3] (B = 0 when the model reads no colours)
+    # each submap's own camera T_cw in its own frame (x - centroid): eval.start_views; None = not given
+    view_pose: jax.Array | None = None  # f32[S, 4, 4]
 
 
 def device_arrays(db: Database) -> DatabaseArrays:
     """The device pytree of a database (put on the default device)."""
     hi = db.centroid.astype(np.float32)
     lo = (db.centroid - hi.astype(np.float64)).astype(np.float32)
+    view_pose = np.stack([geometry.pose_in_frame_f64(pose, centre) for pose, centre in zip(db.pose_cw, db.centroid)])
     return DatabaseArrays(*(jnp.asarray(a) for a in (db.points, db.valid, db.point_desc, db.global_desc, hi, lo,
-                                                     db.view_grid, db.view_uv, db.colours)))
+                                                     db.view_grid, db.view_uv, db.colours,
+                                                     view_pose.astype(np.float32))))
 
 
 # ---------------------------------------------------------------------------- identity

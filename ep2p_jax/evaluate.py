@@ -118,14 +118,9 @@ def _point_accuracies(out, label_fn, db: database_lib.Database, pose_gt: np.ndar
 
 
 def coverage_samples(db: database_lib.Database) -> tuple[np.ndarray, np.ndarray]:
-    """(f[S, n, 3] batching.coverage_sample of each submap's points, in the frame of the centre
-    f64[3] of the database's centroids), the points `view_coverage` projects; drawn once per database."""
-    rng = np.random.default_rng(0)
-    centre = db.centroid.mean(0)  # one float64 frame near the data keeps float32 exact
-    samples = []
-    for s in range(db.size):
-        samples.append(batching.coverage_sample(db.points[s][db.valid[s]], rng) + (db.centroid[s] - centre))
-    return np.stack(samples), centre
+    """`batching.coverage_samples` of the database's submap files (what training's positives are
+    measured on), drawn once per database: the points `view_coverage` projects and their frame."""
+    return batching.coverage_samples(db.pointcloud_paths, np.random.default_rng(0))
 
 
 def view_coverage(db: database_lib.Database, poses: np.ndarray, Ks: np.ndarray, config,

@@ -191,6 +191,34 @@ def _self_score(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.
                                          model.patch_grid(image_hw))[0])
 
 
+def start_view_poses(db: database_lib.DatabaseArrays, retrieved: np.ndarray, count: int) -> np.ndarray:
+    """eval.start_views: the database's own cameras f64[n, 4, 4] (T_cw in the anchor frame, n = min(count,
+    S)): the retrieved submaps' in their rank order, then the other submaps' by the distance of their
+    camera centre from the nearest retrieved one (a query lies near some database view, not always near
+    the most similar one)."""
+    retrieved = np.asarray(retrieved)
+    hi, lo, own = (np.asarray(a, np.float64) for a in jax.device_get((db.centroid_hi, db.centroid_lo, db.view_pose)))
+    centroid = hi + lo
+    poses = own.copy()  # each camera moved into the anchor's frame: x - c_anchor = (x - c_s) - (c_anchor - c_s)
+    poses[:, :3, 3] += np.einsum("sij,sj->si", own[:, :3, :3], centroid[retrieved[0]] - centroid)
+    centres = -np.einsum("sji,sj->si", poses[:, :3, :3], poses[:, :3, 3])
+    distance = np.min(np.linalg.norm(centres[:, None] - centres[retrieved][None], axis=-1), axis=1)
+    others = [s for s in np.argsort(distance, kind="stable") if s not in set(retrieved.tolist())]
+    return poses[np.concatenate([retrieved, np.asarray(others, np.int64)])[:count]]
+
+
+def _agreement(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.ndarray, valid: np.ndarray,
+               log_prob: np.ndarray, K: np.ndarray) -> int:
+    """Points whose class under `pose` is their most likely one (the inliers `_search` reports)."""
+    model = EP2PLoc(config.model)
+    image_hw = tuple(config.model.image_hw)
+    keep = np.flatnonzero(valid)
+    classes = pose_search.point_classes(pose[None], points[keep], K, image_hw, model.stride,
+                                        model.patch_grid(image_hw))[0]
+    best = np.argmax(np.asarray(log_prob).reshape(len(points), -1)[keep], axis=1)
+    return int(((classes > 0) & (classes == best)).sum())
+
+
 def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: database_lib.DatabaseArrays,
                     K: np.ndarray, reclassify: Callable | None = None) -> tuple[np.ndarray, int]:
     """eval.pnp=likelihood on the host: `pose_search.search_pose` over the retrieved submaps' points
@@ -199,15 +227,28 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     the submaps encoded from that camera; eval.refine_searches searches from them (independent seeds,
     within a shrinking radius of the estimate), each reclassified from its own pose, and the most
     self-consistent replaces the estimate when it scores higher than the estimate does.
+    With eval.start_views = n > 0 the rounds start from the most self-consistent of the search's pose
+    and n database cameras (`start_view_poses`), each scored under its own reclassification.
     Returns (pose_local f64[4, 4] in the anchor frame, inliers: see `_search`)."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(out.retrieved)))
     k = len(out.retrieved)
     pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0)
-    rounds = int(config.eval.refine_rounds)
-    if rounds == 0 or reclassify is None or not np.all(np.isfinite(pose)):
+    rounds, views = int(config.eval.refine_rounds), int(config.eval.start_views)
+    if reclassify is None or (rounds == 0 and views == 0):
         return pose, inliers
-    log_prob = reclassify(pose)  # the classification from the current estimate, carried over rounds
-    current = _self_score(config, pose, points, valid, log_prob, K)
+    current, log_prob = -np.inf, None  # the estimate's self-consistency and its classification
+    if np.all(np.isfinite(pose)):
+        log_prob = reclassify(pose)  # the classification from the current estimate, carried over rounds
+        current = _self_score(config, pose, points, valid, log_prob, K)
+    if views > 0 and db.view_pose is not None:
+        for camera in start_view_poses(db, out.retrieved, views):
+            camera_log_prob = reclassify(camera)
+            score = _self_score(config, camera, points, valid, camera_log_prob, K)
+            if score > current:
+                current, pose, log_prob = score, camera, camera_log_prob
+                inliers = _agreement(config, camera, points, valid, camera_log_prob, K)
+    if log_prob is None:  # no search result and no database camera
+        return pose, inliers
     for index in range(rounds):
         radius = tuple(r * REFINE_SHRINK ** index for r in REFINE_RADIUS)
         best = None  # the most self-consistent of this round's searches: (score, pose, inliers, log_prob)
@@ -427,7 +468,7 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
         out = jax.device_get(out)
         if solver == "likelihood":
             reclassify = None
-            if int(config.eval.refine_rounds) > 0:
+            if int(config.eval.refine_rounds) > 0 or int(config.eval.start_views) > 0:
                 refine_fn = _reclassifier(config)
                 pixels, K32 = jnp.asarray(query.pixels, jnp.float32), jnp.asarray(query.K, jnp.float32)
                 retrieved = jnp.asarray(out.retrieved)

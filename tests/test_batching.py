@@ -271,3 +271,33 @@ def test_coverage_sample_draws_distinct_points_and_repeats_only_when_short():
     got = batching.coverage_sample(few, rng)
     assert got.shape == (n, 3) and sorted(map(tuple, np.unique(got, axis=0))) == sorted(map(tuple, few))
     assert (batching.coverage_sample(np.zeros((0, 3)), rng) == 1e9).all()  # projects nowhere: covers nothing
+
+
+def test_training_and_evaluation_measure_coverage_on_the_same_submap_points(tmp_path):
+    """batching.coverage_samples is the one source: every sampled point is a row of its submap file
+    (hidden points included, not a database's IPR-kept subset), in one frame for all submaps, and
+    evaluation's samples of a database are these of its files."""
+    from types import SimpleNamespace
+
+    from ep2p_jax import evaluate
+
+    rng = np.random.default_rng(3)
+    files, clouds = [], []
+    for index, count in enumerate((900, 40)):  # one submap with more points than the sample, one with fewer
+        cloud = rng.normal(size=(count, 3)) + np.array([1e5, -2e5, 7.0]) + index  # far from the origin
+        np.save(tmp_path / f"submap_{index}.npy", cloud)
+        files.append(str(tmp_path / f"submap_{index}.npy"))
+        clouds.append(cloud)
+    samples, centre = batching.coverage_samples(files, np.random.default_rng(0))
+    assert samples.shape == (2, batching.COVERAGE_SAMPLE_POINTS, 3) and samples.dtype == np.float64
+    np.testing.assert_allclose(centre, np.mean([s.mean(0) for s in samples + centre], axis=0))
+    assert np.abs(samples).max() < 20  # centred: float32 projection stays exact
+    for sample, cloud in zip(samples, clouds):
+        rows = {tuple(np.round(row, 6)) for row in cloud}
+        assert all(tuple(np.round(point, 6)) in rows for point in sample + centre)
+    # a stand-in database whose kept points are a different set: evaluation must not read them
+    db = SimpleNamespace(pointcloud_paths=tuple(files), points=np.zeros((2, 8, 3)), valid=np.ones((2, 8), bool),
+                         centroid=np.zeros((2, 3)), size=2)
+    eval_samples, eval_centre = evaluate.coverage_samples(db)
+    np.testing.assert_array_equal(eval_samples, samples)
+    np.testing.assert_array_equal(eval_centre, centre)

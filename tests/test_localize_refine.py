@@ -109,3 +109,104 @@ def test_refine_searches_keep_the_most_self_consistent_search_of_each_round(monk
     seeds.clear(), priors.clear()
     pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), lambda p: np.array([p[0, 3]]))
     assert float(pose[0, 3]) == 4.0 and seeds == [0, 1, 2]
+
+
+def _rotation(rng):
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def test_start_views_are_the_database_cameras_in_the_anchor_frame_retrieved_first_then_nearest():
+    """eval.start_views: device_arrays carries each submap's own camera in its own frame; start_view_poses
+    moves them into the anchor's frame (checked against the world poses moved directly, at coordinates
+    where float32 world poses would lose centimetres) and orders them: the retrieved in rank order, then
+    the others by the distance of their centre from the nearest retrieved camera."""
+    from ep2p_jax import geometry
+
+    rng = np.random.default_rng(5)
+    count = 6
+    origin = np.array([4.2e5, -3.1e5, 12.0])  # KITTI-scale world coordinates
+    centres = origin + np.array([[0, 0, 0], [10, 0, 0], [0.5, 0.2, 0], [30, 0, 0], [10.4, 1, 0], [2.5, 0, 0]])
+    world = []
+    for centre in centres:
+        rotation = _rotation(rng)
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = rotation, -rotation @ centre
+        world.append(pose)
+    world = np.stack(world)
+    centroids = centres + rng.normal(size=(count, 3))  # each submap's origin near its camera
+    budget = 4
+    db_host = database.Database(
+        meta={}, points=np.zeros((count, budget, 3), np.float32), valid=np.ones((count, budget), bool),
+        point_desc=np.zeros((count, budget, 2), np.float16), global_desc=np.zeros((count, 2), np.float32),
+        centroid=centroids, pose_cw=world, K=np.tile(np.eye(3), (count, 1, 1)), num_raw=np.full(count, budget),
+        num_kept=np.full(count, budget), view_grid=np.zeros((count, 0, 1), np.float16),
+        view_uv=np.zeros((count, 0, 2), np.float32), colours=np.zeros((count, 0, 3), np.float16),
+        areas=("a",) * count, image_paths=("",) * count, pointcloud_paths=("",) * count)
+    db = database.device_arrays(db_host)
+    retrieved = np.array([1, 0])  # anchor = submap 1
+    got = localize.start_view_poses(db, retrieved, 5)
+    # retrieved 1, 0; then by the distance from the nearest retrieved camera: 2 (0.54 m from 0), 4 (1.08 m
+    # from 1), 5 (2.5 m from 0); 3 (20 m from 1) is left out by the count
+    order = [1, 0, 2, 4, 5]
+    want = np.stack([geometry.pose_in_frame_f64(world[s], centroids[1]) for s in order])
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    assert len(localize.start_view_poses(db, retrieved, 100)) == count
+
+
+def test_start_views_start_the_rounds_from_the_most_self_consistent_camera(monkeypatch):
+    """eval.start_views: the search's pose and the start views are each scored under their own
+    reclassification; the best starts the rounds (its inliers reported if nothing beats it), a search
+    that fails leaves the start views to choose from. Stand-ins as in the test above."""
+    import os
+    from types import SimpleNamespace
+
+    from ep2p_jax import config as config_lib
+
+    config = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "..", "experiments", "tiny.py"))
+    with config.unlocked():
+        config.eval.refine_rounds = 1
+        config.eval.start_views = 3
+
+    def pose_at(x):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        return pose
+
+    scores = {0.0: 1.0, 10.0: 0.5, 11.0: 4.0, 12.0: 2.0, 7.0: 3.0, 8.0: 5.0}
+    searched_from = []
+    search_result = {"x": 0.0}
+
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None):
+        if prior_pose is None:
+            x = search_result["x"]
+            return pose_at(x), 0.0, 1 if np.isfinite(x) else 0
+        searched_from.append(float(prior_pose[0, 3]))
+        return pose_at(7.0 if prior_pose[0, 3] == 11.0 else 8.0), 0.0, 70
+
+    monkeypatch.setattr(localize, "_GATHER", lambda db, retrieved: (np.zeros((4, 3)), np.ones(4, bool), None))
+    monkeypatch.setattr(localize, "_search", search)
+    monkeypatch.setattr(localize, "_self_score", lambda c, pose, p, v, log_prob, K: scores[float(log_prob[0])])
+    monkeypatch.setattr(localize, "_agreement", lambda c, pose, p, v, log_prob, K: int(100 * pose[0, 3]))
+    monkeypatch.setattr(localize, "start_view_poses", lambda db, retrieved, n: np.stack([pose_at(10.0 + i)
+                                                                                       for i in range(n)]))
+    out = localize.LocalizeOutput(*([None] * len(localize.LocalizeOutput._fields)))._replace(
+        retrieved=np.array([0]), class_log_prob=np.zeros((1, 4, 2)))
+    db = SimpleNamespace(view_pose=np.zeros((3, 4, 4)))
+    reclassify = lambda p: np.array([p[0, 3]])  # noqa: E731
+    # search x=0 (1.0), views 10 (0.5), 11 (4.0), 12 (2.0): the round starts from 11; its search finds 7 (3.0 < 4.0)
+    pose, inliers = localize.likelihood_pose(config, out, db, np.eye(3), reclassify)
+    assert searched_from == [11.0] and float(pose[0, 3]) == 11.0 and inliers == 1100
+    search_result["x"] = np.nan  # the search fails: the views still start the rounds
+    searched_from.clear()
+    pose, inliers = localize.likelihood_pose(config, out, db, np.eye(3), reclassify)
+    assert searched_from == [11.0] and float(pose[0, 3]) == 11.0
+    with config.unlocked():
+        config.eval.start_views = 0  # off: the search's pose starts the rounds, as before
+    search_result["x"] = 0.0
+    searched_from.clear()
+    pose, inliers = localize.likelihood_pose(config, out, db, np.eye(3), reclassify)
+    assert searched_from == [0.0] and float(pose[0, 3]) == 8.0 and inliers == 70

@@ -81,12 +81,21 @@ class Batch(NamedTuple):
 
 def coverage_sample(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """COVERAGE_SAMPLE_POINTS of a submap's points f[N, 3] drawn without replacement (repeated when it
-    has fewer), the points `view_coverage` projects; an empty submap gives one far point (covers nothing).
-    Training draws them from the submap files, evaluation from the database's kept points."""
+    has fewer), the points `view_coverage` projects; an empty submap gives one far point (covers nothing)."""
     if len(points) == 0:
         return np.full((COVERAGE_SAMPLE_POINTS, 3), 1e9)
     pick = rng.choice(len(points), size=min(COVERAGE_SAMPLE_POINTS, len(points)), replace=False)
     return np.resize(points[pick], (COVERAGE_SAMPLE_POINTS, 3))
+
+
+def coverage_samples(pointcloud_paths: Sequence[str], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(f64[S, n, 3], centre f64[3]): `coverage_sample` of every submap file's points (all of them, hidden
+    ones included), minus the mean of the samples' means, which keeps float32 coverage exact at
+    KITTI-scale coordinates. The one source of coverage: training's positives and evaluation's
+    best-covering submaps and retrieval recall read the same points."""
+    samples = [coverage_sample(benchmark.load_submap(path), rng) for path in pointcloud_paths]
+    centre = np.mean([sample.mean(0) for sample in samples], axis=0)
+    return np.stack(samples) - centre, centre
 
 
 def view_coverage(points: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, image_hw, max_depth: float) -> jax.Array:
@@ -117,17 +126,12 @@ def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num
     for area_index, area in enumerate(areas):
         area_entries = [entry for split in splits for entry in benchmark.read_split(root, split_dir, area, split)]
         first = len(entries)
-        samples, poses, Ks, sizes = [], [], [], []
-        for entry in area_entries:
-            points = benchmark.load_submap(entry.pointcloud_path)
-            coloured = coloured and os.path.isfile(benchmark.colour_path(entry.pointcloud_path))
-            samples.append(coverage_sample(points, rng))
-            poses.append(entry.pose_cw)
-            Ks.append(entry.K)
-            sizes.append(_image_hw(entry.image_path))
-        # Centre the area in float64 so that float32 coverage is exact at KITTI-scale coordinates.
-        centre = np.mean([s.mean(0) for s in samples], axis=0)
-        samples = np.stack(samples) - centre
+        samples, centre = coverage_samples([entry.pointcloud_path for entry in area_entries], rng)
+        coloured = coloured and all(os.path.isfile(benchmark.colour_path(entry.pointcloud_path))
+                                    for entry in area_entries)
+        poses = [entry.pose_cw for entry in area_entries]
+        Ks = [entry.K for entry in area_entries]
+        sizes = [_image_hw(entry.image_path) for entry in area_entries]
         poses_centred = np.stack([geometry.pose_in_frame_f64(pose, centre) for pose in poses])
         if len(set(sizes)) != 1:
             raise benchmark.BenchmarkFormatError(f"area {area}: images of different sizes {sorted(set(sizes))}")
