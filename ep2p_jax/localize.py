@@ -203,7 +203,8 @@ def start_view_poses(db: database_lib.DatabaseArrays, retrieved: np.ndarray, cou
     poses[:, :3, 3] += np.einsum("sij,sj->si", own[:, :3, :3], centroid[retrieved[0]] - centroid)
     centres = -np.einsum("sji,sj->si", poses[:, :3, :3], poses[:, :3, 3])
     distance = np.min(np.linalg.norm(centres[:, None] - centres[retrieved][None], axis=-1), axis=1)
-    others = [s for s in np.argsort(distance, kind="stable") if s not in set(retrieved.tolist())]
+    taken = set(retrieved.tolist())
+    others = [s for s in np.argsort(distance, kind="stable") if s not in taken]
     return poses[np.concatenate([retrieved, np.asarray(others, np.int64)])[:count]]
 
 
