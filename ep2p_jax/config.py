@@ -172,6 +172,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
     need(int(config.eval.refine_searches) >= 1, "eval.refine_searches", "an integer >= 1")
     need(int(config.eval.start_views) >= 0, "eval.start_views", "an integer >= 0 (0 = off)")
+    need(config.eval.view_prior_scale >= 0, "eval.view_prior_scale", ">= 0 (1 = the prior as trained)")
+    need(config.eval.view_prior_scale == 1.0 or config.model.point.view_prior, "eval.view_prior_scale",
+         "1.0 for a model without model.point.view_prior (there is no prior to scale)")
     need(config.eval.ransac_threshold_px > 0, "eval.ransac_threshold_px", "> 0 pixels")
     point = config.model.point
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
@@ -321,6 +324,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and
     # this many database cameras near the retrieved ones (localize.start_view_poses); 0 = the search's pose
     config.eval.start_views = 0
+    # with model.point.view_prior: the learned prior strength times this at test time (evaluate, localize,
+    # the probes); < 1 = the classification from a camera leans less on that camera, so that the
+    # render-and-compare rounds move toward the truth (docs/probes.md, session 9); 1 = as trained
+    config.eval.view_prior_scale = 1.0
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

@@ -493,8 +493,31 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
 # ---------------------------------------------------------------------------- from a workdir
 
 
+VIEW_PRIOR_PARAM = "view_prior_scale"  # EP2PLoc's learned strength of model.point.view_prior
+
+
+def temper_view_prior(params, factor: float):
+    """params with the learned view-prior strength times `factor` (eval.view_prior_scale); the same
+    object when factor is 1. A model without a view prior has nothing to scale: ValueError."""
+    if factor == 1.0:
+        return params
+    found = []
+
+    def scale(path, leaf):
+        if getattr(path[-1], "key", None) == VIEW_PRIOR_PARAM:
+            found.append(jax.tree_util.keystr(path))
+            return leaf * jnp.asarray(factor, leaf.dtype)
+        return leaf
+    tempered = jax.tree_util.tree_map_with_path(scale, params)
+    if not found:
+        raise ValueError(f"eval.view_prior_scale = {factor}: the model has no {VIEW_PRIOR_PARAM} parameter "
+                         f"(model.point.view_prior is off); leave it at 1.0")
+    return tempered
+
+
 def restore_params(workdir: str, config: ml_collections.ConfigDict, step: int | None = None):
-    """(params, step) of the latest checkpoint in workdir, or of `step` (no optimizer state is compiled)."""
+    """(params, step) of the latest checkpoint in workdir, or of `step` (no optimizer state is compiled),
+    as the test-time commands use them: the view prior tempered by eval.view_prior_scale."""
     from ep2p_jax import checkpoints, train_state  # the workdir layout and the state checkpoints hold
 
     if not os.path.isdir(os.path.join(workdir, "checkpoints")):  # read-only: never create the folder
@@ -507,7 +530,7 @@ def restore_params(workdir: str, config: ml_collections.ConfigDict, step: int | 
     abstract = jax.eval_shape(lambda rng: train_state.create_state(config, rng, pretrained=False)[2],
                               jax.random.PRNGKey(0))  # shapes only: no pretrained file is read
     state, step = checkpoints.restore_latest(manager, abstract, step)
-    return state.params, step
+    return temper_view_prior(state.params, float(config.eval.view_prior_scale)), step
 
 
 def workdir_config(workdir: str) -> ml_collections.ConfigDict:

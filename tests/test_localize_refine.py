@@ -210,3 +210,31 @@ def test_start_views_start_the_rounds_from_the_most_self_consistent_camera(monke
     searched_from.clear()
     pose, inliers = localize.likelihood_pose(config, out, db, np.eye(3), reclassify)
     assert searched_from == [0.0] and float(pose[0, 3]) == 8.0 and inliers == 70
+
+
+def test_temper_view_prior_scales_only_the_learned_prior_strength():
+    """eval.view_prior_scale: restore_params hands evaluation the params with the view prior's learned
+    strength times the factor, every other leaf untouched; 1 is the params as trained (the same object);
+    a model without the parameter is an error, not a silent no-op."""
+    params = {"params": {"view_prior_scale": jnp.asarray(2.0), "view_image_scale": jnp.asarray(3.0),
+                         "classifier": {"kernel": jnp.arange(4.0)}}}
+    tempered = localize.temper_view_prior(params, 0.25)
+    assert float(tempered["params"]["view_prior_scale"]) == 0.5
+    assert float(tempered["params"]["view_image_scale"]) == 3.0
+    np.testing.assert_array_equal(tempered["params"]["classifier"]["kernel"], np.arange(4.0))
+    assert float(params["params"]["view_prior_scale"]) == 2.0  # the restored params are not changed in place
+    assert localize.temper_view_prior(params, 1.0) is params
+    import pytest
+
+    with pytest.raises(ValueError, match="eval.view_prior_scale = 0.5: the model has no view_prior_scale"):
+        localize.temper_view_prior({"params": {"classifier": {"kernel": jnp.arange(4.0)}}}, 0.5)
+    # a real model with the prior has the parameter where temper_view_prior looks for it
+    config = configs.tiny()
+    config.point.view_prior = True
+    real = EP2PLoc(config).init_params(jax.random.key(0))
+    from flax import traverse_util
+
+    before = traverse_util.flatten_dict(jax.device_get(real))
+    after = traverse_util.flatten_dict(jax.device_get(localize.temper_view_prior(real, 0.0)))
+    changed = [path for path in before if not np.array_equal(before[path], after[path])]
+    assert [path[-1] for path in changed] == [localize.VIEW_PRIOR_PARAM] and float(after[changed[0]]) == 0.0
