@@ -15,7 +15,8 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
 - 16 x 16 patches of 8 px (two Swin stages) instead of 8 x 8 of 16 px, with the cheaper step that
   pays for them (one FPT block per level, a 3^3 first kernel, classifier hidden width 16);
 - localization by the pose search over the patch distributions with render-and-compare rounds
-  (`eval.pnp=likelihood`, `eval.refine_rounds`), the only solver these distributions localize with.
+  (`eval.pnp=likelihood`, `eval.refine_rounds`), the only solver these distributions localize with,
+  the view prior at half its learned strength (`eval.view_prior_scale`).
 The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
 did not move localization (docs/probes.md, session 7).
 """
@@ -56,4 +57,8 @@ def get_config():
     config.eval.pnp = "likelihood"
     config.eval.refine_rounds = 2
     config.eval.refine_searches = 1
+    # the view prior at half its learned strength when localizing: the classification from a camera then
+    # leans less on that camera and the rounds move toward the truth (docs/probes.md, session 9: 31 against
+    # 22 of 261 queries at (1 m, 5 deg) over three seeds)
+    config.eval.view_prior_scale = 0.5
     return config
