@@ -174,9 +174,7 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     prior_radius=prior_radius)
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
-    classes = pose_search.point_classes(found.pose[None], points[keep], K, image_hw, model.stride, grid_hw)[0]
-    agree = (classes > 0) & (classes == np.argmax(log_prob[keep], axis=1))
-    return found.pose, found.log_likelihood, int(agree.sum())
+    return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)
 
 
 def _self_score(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.ndarray, valid: np.ndarray,
@@ -199,9 +197,9 @@ def start_view_poses(db: database_lib.DatabaseArrays, retrieved: np.ndarray, cou
     retrieved = np.asarray(retrieved)
     hi, lo, own = (np.asarray(a, np.float64) for a in jax.device_get((db.centroid_hi, db.centroid_lo, db.view_pose)))
     centroid = hi + lo
-    poses = own.copy()  # each camera moved into the anchor's frame: x - c_anchor = (x - c_s) - (c_anchor - c_s)
-    poses[:, :3, 3] += np.einsum("sij,sj->si", own[:, :3, :3], centroid[retrieved[0]] - centroid)
-    centres = -np.einsum("sji,sj->si", poses[:, :3, :3], poses[:, :3, 3])
+    # each camera moved into the anchor's frame: x - c_anchor = (x - c_s) - (c_anchor - c_s)
+    poses = np.stack([geometry.pose_in_frame_f64(pose, centroid[retrieved[0]] - c) for pose, c in zip(own, centroid)])
+    centres = -np.einsum("sji,sj->si", poses[:, :3, :3], poses[:, :3, 3])  # C = -R^T t
     distance = np.min(np.linalg.norm(centres[:, None] - centres[retrieved][None], axis=-1), axis=1)
     taken = set(retrieved.tolist())
     others = [s for s in np.argsort(distance, kind="stable") if s not in taken]

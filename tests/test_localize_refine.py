@@ -58,24 +58,33 @@ def test_reclassify_encodes_every_retrieved_submap_from_the_camera_in_its_own_fr
     assert np.abs(other - got).max() > 2e-2
 
 
-def test_refine_searches_keep_the_most_self_consistent_search_of_each_round(monkeypatch):
-    """eval.refine_searches: every round runs that many pose searches with distinct seeds from the
-    current estimate's classification; the one whose own reclassification scores highest replaces
-    the estimate only when it beats the estimate's score. Searches and scores are stand-ins here, so
-    the selection is checked exactly (the numeric parts have their own tests)."""
+def _tiny_with_eval(**eval_keys):
+    """experiments/tiny.py with the given eval keys (the likelihood tests below use stand-in searches)."""
     import os
 
     from ep2p_jax import config as config_lib
 
     config = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "..", "experiments", "tiny.py"))
     with config.unlocked():
-        config.eval.refine_rounds = 2
-        config.eval.refine_searches = 3
+        for key, value in eval_keys.items():
+            config.eval[key] = value
+    return config
 
-    def pose_at(x):
-        pose = np.eye(4)
-        pose[0, 3] = x
-        return pose
+
+def _pose_at(x):
+    """A camera told apart by its x translation (the stand-in scores read it)."""
+    pose = np.eye(4)
+    pose[0, 3] = x
+    return pose
+
+
+def test_refine_searches_keep_the_most_self_consistent_search_of_each_round(monkeypatch):
+    """eval.refine_searches: every round runs that many pose searches with distinct seeds from the
+    current estimate's classification; the one whose own reclassification scores highest replaces
+    the estimate only when it beats the estimate's score. Searches and scores are stand-ins here, so
+    the selection is checked exactly (the numeric parts have their own tests)."""
+    config = _tiny_with_eval(refine_rounds=2, refine_searches=3)
+    pose_at = _pose_at
 
     # the score of a camera is read from its x translation; a round's candidates are found by seed
     scores = {0.0: 1.0, 1.0: 0.5, 2.0: 3.0, 3.0: 2.0, 4.0: 2.5, 5.0: 2.9, 6.0: 9.0}
@@ -161,20 +170,10 @@ def test_start_views_start_the_rounds_from_the_most_self_consistent_camera(monke
     """eval.start_views: the search's pose and the start views are each scored under their own
     reclassification; the best starts the rounds (its inliers reported if nothing beats it), a search
     that fails leaves the start views to choose from. Stand-ins as in the test above."""
-    import os
     from types import SimpleNamespace
 
-    from ep2p_jax import config as config_lib
-
-    config = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "..", "experiments", "tiny.py"))
-    with config.unlocked():
-        config.eval.refine_rounds = 1
-        config.eval.start_views = 3
-
-    def pose_at(x):
-        pose = np.eye(4)
-        pose[0, 3] = x
-        return pose
+    config = _tiny_with_eval(refine_rounds=1, start_views=3)
+    pose_at = _pose_at
 
     scores = {0.0: 1.0, 10.0: 0.5, 11.0: 4.0, 12.0: 2.0, 7.0: 3.0, 8.0: 5.0}
     searched_from = []
