@@ -151,6 +151,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(0.0 <= loss.render_pose_blend <= 1.0, "loss.render_pose_blend", "in [0, 1]")
     need(loss.render_pose_jitter_m >= 0, "loss.render_pose_jitter_m", ">= 0 metres")
     need(0 <= loss.render_pose_jitter_deg <= 180, "loss.render_pose_jitter_deg", "degrees in [0, 180]")
+    need(0 <= loss.view_prior_dropout < 1, "loss.view_prior_dropout", "a probability in [0, 1)")
+    need(loss.view_prior_dropout == 0 or config.model.point.view_prior, "loss.view_prior_dropout",
+         "0 for a model without model.point.view_prior (there is no prior to drop)")
     for key in ("pixel_start_step", "kl_start_step"):
         need(int(loss[key]) >= 0, f"loss.{key}", "a step >= 0 (0 = from the start)")
     need(0 <= data.augment_yaw_deg <= 180, "data.augment_yaw_deg", "degrees in [0, 180]")
@@ -296,6 +299,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # this many degrees in random directions (losses.jitter_pose), as a pose estimate's error is
     config.loss.render_pose_jitter_m = 0.0
     config.loss.render_pose_jitter_deg = 0.0
+    # with model.point.view_prior: each training item's prior is switched off with this probability
+    # (losses.view_prior_factors), so that the match by content has to carry those items; 0 = off
+    config.loss.view_prior_dropout = 0.0
     config.loss.kl_start_step = 0
 
     config.train = ml_collections.ConfigDict()

@@ -302,6 +302,15 @@ def kl_normaliser(ema: jax.Array, step: jax.Array, batch_cost: jax.Array, moment
 
 RENDER_BLEND_STREAM = 0x5EED  # fold_in tag: the blend's draw never reuses an item's other random numbers
 RENDER_JITTER_STREAM = 0x5EEE  # and the jitter's (loss.render_pose_jitter_*) neither
+VIEW_PRIOR_DROP_STREAM = 0x5EEF  # nor the view prior's dropout (loss.view_prior_dropout)
+
+
+def view_prior_factors(item_rngs: jax.Array, dropout: float) -> jax.Array:
+    """loss.view_prior_dropout: f32[B] of 0 (the item's view prior off, probability `dropout`) or 1, one
+    draw per item key. Dropped items must be matched by content alone (the rendered view, colours,
+    geometry); at test time the prior is there (times eval.view_prior_scale)."""
+    draw = jax.vmap(lambda key: jax.random.uniform(jax.random.fold_in(key, VIEW_PRIOR_DROP_STREAM), ()))(item_rngs)
+    return (draw >= dropout).astype(jnp.float32)
 
 
 def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, *, most: float,
@@ -352,9 +361,10 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     # local batch size, so N devices reproduce the 1-device numbers bit for bit instead of
     # drifting through Adam and the PnP (vmapped batches of 1 and 2 round differently).
     def encode(item):
-        image, points, valid, colours, view_pose, view_K = item
+        image, points, valid, colours, view_pose, view_K, prior_factor = item
         return (model.apply(params, image, method=EP2PLoc.encode_image),
-                model.apply(params, points, valid, colours, view_pose, view_K, method=EP2PLoc.encode_points))
+                model.apply(params, points, valid, colours, view_pose, view_K, prior_factor,
+                            method=EP2PLoc.encode_points))
 
     view_pose = positives.view_pose
     if config.loss.render_pose_blend > 0:  # render-and-compare training: the view camera nearer the query
@@ -362,8 +372,11 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
             blended_view_pose, most=float(config.loss.render_pose_blend),
             jitter_m=float(config.loss.render_pose_jitter_m), jitter_deg=float(config.loss.render_pose_jitter_deg)))(
             positives.view_pose, positives.pose_gt, item_rngs)
+    # None (no dropout) leaves the encoder's program as it was without the key
+    prior_factor = view_prior_factors(item_rngs, float(config.loss.view_prior_dropout)) \
+        if config.loss.view_prior_dropout > 0 else None
     image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours,
-                                                view_pose, positives.view_K))
+                                                view_pose, positives.view_K, prior_factor))
 
     all_global, all_area = point_enc.global_desc, area
     if axis_name is not None:

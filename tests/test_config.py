@@ -69,7 +69,8 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("data.augment_yaw_deg=200.0", "data.augment_yaw_deg"), ("data.augment_shift_m=-0.1", "data.augment_shift_m"),
     ("data.augment_colour=1.0", "data.augment_colour"), ("data.own_positive_steps=-1", "data.own_positive_steps"),
     ("model.heads.cross_attention_heads=3", "model.heads.cross_attention_heads"),
-    ("eval.start_views=-2", "eval.start_views"),
+    ("eval.start_views=-2", "eval.start_views"), ("loss.view_prior_dropout=1.0", "loss.view_prior_dropout"),
+    ("loss.view_prior_dropout=0.3", "loss.view_prior_dropout"),  # the tiny model has no view prior
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])

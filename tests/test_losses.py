@@ -276,3 +276,14 @@ def test_render_pose_jitter_moves_and_turns_within_its_bounds_in_every_direction
     assert 0 <= fractions.min() and fractions.max() <= 0.5 + 1e-12
     np.testing.assert_allclose(np.asarray(geometry.blend_poses(jnp.asarray(own), jnp.asarray(truth), 0.0)), own,
                                atol=1e-6)
+
+
+def test_view_prior_dropout_drops_each_item_with_its_probability_from_its_own_key():
+    """losses.view_prior_factors: 0 / 1 per item, P(0) = the dropout (binomial bound over 4,000 keys), the
+    same key giving the same draw whatever the batch around it, and dropout 0 keeping every prior."""
+    keys = jax.random.split(jax.random.PRNGKey(5), 4000)
+    factors = np.asarray(jax.jit(losses.view_prior_factors, static_argnums=1)(keys, 0.3))
+    assert set(np.unique(factors)) == {0.0, 1.0}
+    assert abs((factors == 0).mean() - 0.3) < 4 * np.sqrt(0.3 * 0.7 / 4000)
+    np.testing.assert_array_equal(np.asarray(losses.view_prior_factors(keys[17:19], 0.3)), factors[17:19])
+    assert np.all(np.asarray(losses.view_prior_factors(keys[:100], 0.0)) == 1.0)

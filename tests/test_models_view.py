@@ -110,7 +110,8 @@ def test_view_prior_adds_a_cosine_kernel_of_the_offset_to_the_similarity():
     points, _, _ = _cloud(3, config.point_budget)
     points[:5, 2] = -6.0  # behind the camera (camera z = -2)
     valid = jnp.ones(config.point_budget, bool)
-    encoding = jax.jit(lambda p: model.apply(p, points, valid, None, POSE, K, method=EP2PLoc.encode_points))(params)
+    encode = jax.jit(lambda p, f: model.apply(p, points, valid, None, POSE, K, f, method=EP2PLoc.encode_points))
+    encoding, dropped = encode(params, 1.0), encode(params, 0.0)  # prior_factor (loss.view_prior_dropout)
     image = jax.random.uniform(jax.random.key(1), (h, w, 3), minval=-1.0, maxval=1.0)
     patch_desc = np.asarray(jax.jit(lambda p: model.apply(p, image, method=EP2PLoc.encode_image).patch_desc)(params))
     point_desc = np.asarray(encoding.point_desc)
@@ -135,6 +136,9 @@ def test_view_prior_adds_a_cosine_kernel_of_the_offset_to_the_similarity():
     assert inside.sum() > 50
     np.testing.assert_array_equal(np.argmax(got, 1)[inside], nearest[inside])
     np.testing.assert_allclose(np.linalg.norm(point_desc[kept, :-d], axis=-1), 1.0, atol=1e-4)
+    # prior_factor 0: the prior's dimensions are 0, the content dimensions unchanged
+    np.testing.assert_array_equal(np.asarray(dropped.point_desc)[:, -d:], 0.0)
+    np.testing.assert_array_equal(np.asarray(dropped.point_desc)[:, :-d], point_desc[:, :-d])
 
 
 def test_view_cross_attention_starts_as_the_model_without_it_and_then_reads_the_rendered_view():

@@ -17,7 +17,8 @@ g = model.stride = 2D patch size, P = Ph * Pw = ceil(H/g) * ceil(W/g)):
       points: f32[M, 3] centred (see `centre_points`), valid: bool[M], colours: f32[M, 3] in
       [-1, 1] (used, and required, when config.point.colour_features); view_pose f32[4, 4] T_cw and
       view_K f32[3, 3] of the submap's own (database) image in the same frame (used, and required,
-      when config.point.view_features: `view_features`)
+      when config.point.view_features: `view_features`); prior_factor f32[] (optional, with
+      config.point.view_prior): the learned prior strength times it (training's loss.view_prior_dropout)
           ->  point_desc f32[M, D] (unit norm; 0 at invalid points), global_desc f32[G] (G_P),
               point_valid bool[M] (valid and kept by the voxel budget), num_voxels i32[5],
               num_dropped_points i32[], num_dropped_voxels i32[4]
@@ -171,7 +172,8 @@ class EP2PLoc(nn.Module):
         return ImageEncoding(patch_desc, global_desc)
 
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
-                      view_pose: jax.Array | None = None, view_K: jax.Array | None = None) -> PointEncoding:
+                      view_pose: jax.Array | None = None, view_K: jax.Array | None = None,
+                      prior_factor: jax.Array | None = None) -> PointEncoding:
         point_config, image_hw = self.config.point, tuple(self.config.image_hw)
         view_grid = view_uv = None
         wants_view = any(point_config[key] for key in ("view_features", "view_image", "view_prior"))
@@ -200,7 +202,8 @@ class EP2PLoc(nn.Module):
             # 0 behind that camera. After the global descriptor, which stays a descriptor of content.
             uv, depth = geometry.project(points, view_pose, view_K)
             prior = view.view_prior_features(uv, image_hw) * (aux["point_valid"] & (depth > 0.05))[:, None]
-            point_desc = jnp.concatenate([point_desc, self.view_prior_scale * prior], -1)
+            strength = self.view_prior_scale if prior_factor is None else self.view_prior_scale * prior_factor
+            point_desc = jnp.concatenate([point_desc, strength * prior], -1)
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
                              aux["num_dropped_points"], aux["num_dropped_voxels"], view_grid, view_uv)
 
