@@ -148,6 +148,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(config.model.point.coordinate_scale >= 0, "model.point.coordinate_scale", ">= 0 metres (0 = off)")
     need(loss.patch_loss in losses.PATCH_LOSSES, "loss.patch_loss", f"one of {losses.PATCH_LOSSES}")
     need(loss.visibility_weight >= 0, "loss.visibility_weight", ">= 0")
+    need(loss.patch_targets in losses.PATCH_TARGETS, "loss.patch_targets", f"one of {losses.PATCH_TARGETS}")
     need(0.0 <= loss.render_pose_blend <= 1.0, "loss.render_pose_blend", "in [0, 1]")
     need(loss.render_pose_jitter_m >= 0, "loss.render_pose_jitter_m", ">= 0 metres")
     need(0 <= loss.render_pose_jitter_deg <= 180, "loss.render_pose_jitter_deg", "degrees in [0, 180]")
@@ -291,6 +292,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # (x visibility_weight) + patch CE over the in-image points (losses.patch_loss; ours)
     config.loss.patch_loss = "joint"
     config.loss.visibility_weight = 1.0
+    # the in-image points' patch target: "hard" (their patch; the paper) | "bilinear" (soft: the four
+    # patches around the projection, bilinear weights; losses.bilinear_patch_targets)
+    config.loss.patch_targets = "hard"
     config.loss.pixel_start_step = 0
     # > 0: each training item's point encoder sees its submap from a camera moved t ~ U(0, this) of the
     # way from the submap's own to the query's true pose (losses.blended_view_pose); 0 = the paper's setting

@@ -49,9 +49,37 @@ def global_triplet_loss(image_global, submap_global, area, all_submap_global, al
 PATCH_LOSSES = ("joint", "factorised")
 
 
+PATCH_TARGETS = ("hard", "bilinear")
+
+
+def bilinear_patch_targets(uv: jax.Array, image_hw: tuple[int, int], stride: int) -> tuple[jax.Array, jax.Array]:
+    """loss.patch_targets = "bilinear" (soft patch labels; 2D3D-MATR's are soft too): the four patches
+    whose centres surround each pixel position and their bilinear weights, so that a point near a
+    patch border is half in each and the distribution learns where inside a patch it lies. Positions
+    beyond the outermost centres give their weight to the border patch.
+    uv f[M, 2] (pixel centres at integers) -> (classes i32[M, 4] (1 + row * Pw + col), weights f[M, 4],
+    summing to 1)."""
+    grid_h, grid_w = -(-image_hw[0] // stride), -(-image_hw[1] // stride)
+    cell = (uv - (stride - 1) / 2.0) / stride  # in units of patches, 0 at the first patch's centre
+    low = jnp.floor(cell)
+    frac = cell - low
+    low = low.astype(jnp.int32)
+    cols = jnp.clip(jnp.stack([low[:, 0], low[:, 0] + 1], -1), 0, grid_w - 1)  # [M, 2]
+    rows = jnp.clip(jnp.stack([low[:, 1], low[:, 1] + 1], -1), 0, grid_h - 1)
+    weight_x = jnp.stack([1.0 - frac[:, 0], frac[:, 0]], -1)
+    weight_y = jnp.stack([1.0 - frac[:, 1], frac[:, 1]], -1)
+    classes = 1 + rows[:, :, None] * grid_w + cols[:, None, :]
+    weights = weight_y[:, :, None] * weight_x[:, None, :]
+    return classes.reshape(-1, 4), weights.reshape(-1, 4)
+
+
 def patch_loss(logits: jax.Array, labels: jax.Array, valid: jax.Array, kind: str = "joint",
-               visibility_weight: float = 1.0) -> tuple[jax.Array, jax.Array]:
+               visibility_weight: float = 1.0, soft_targets: tuple[jax.Array, jax.Array] | None = None
+               ) -> tuple[jax.Array, jax.Array]:
     """L_patch and the accuracy; logits: f[M, P+1], labels: i32[M], valid: bool[M] -> (f[], f[]).
+    soft_targets (classes i32[M, T], weights f[M, T], from `bilinear_patch_targets`): the in-image
+    points' patch cross-entropy against these weights instead of their one label (the accuracy stays
+    the label's).
 
     "joint" (the paper): cross-entropy over P + 1 classes, class 0 = not in image.
     "factorised" (ours; DeepI2P, CorrI2P): the same distribution read as p(in image) = 1 - p(0)
@@ -65,6 +93,10 @@ def patch_loss(logits: jax.Array, labels: jax.Array, valid: jax.Array, kind: str
         raise ValueError(f"loss.patch_loss must be one of {PATCH_LOSSES}, got {kind!r}")
     log_probs = jax.nn.log_softmax(logits, axis=-1)
     nll = -jnp.take_along_axis(log_probs, labels[:, None], axis=-1)[:, 0]
+    if soft_targets is not None:
+        classes, weights = soft_targets
+        soft_nll = -jnp.sum(weights * jnp.take_along_axis(log_probs, classes, axis=-1), axis=-1)
+        nll = jnp.where(labels > 0, soft_nll, nll)
     count = jnp.maximum(jnp.sum(valid), 1)
     correct = (jnp.argmax(logits, axis=-1) == labels) & valid
     accuracy = jnp.sum(correct) / count
@@ -253,8 +285,10 @@ def item_losses(rng, params, model, image_enc, point_enc, positive, K, config, s
     point_valid = point_enc.point_valid
     logits = model.apply(params, point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc,
                          point_enc.view_grid, point_enc.view_uv, method=EP2PLoc.classify_patches)
+    soft_targets = (bilinear_patch_targets(positive.uv, image_hw, stride)
+                    if loss_cfg.patch_targets == "bilinear" else None)
     ce, accuracy = patch_loss(logits, positive.patch_label, point_valid, loss_cfg.patch_loss,
-                              loss_cfg.visibility_weight)
+                              loss_cfg.visibility_weight, soft_targets)
     in_image = point_valid & (positive.patch_label > 0)
     prior_ce, in_image_accuracy = patch_diagnostics(logits, positive.patch_label, point_valid)
     always_out = jnp.sum(point_valid & (positive.patch_label == 0)) / jnp.maximum(jnp.sum(point_valid), 1)
