@@ -223,6 +223,54 @@ def test_factorised_patch_loss_is_balanced_visibility_plus_in_image_patch_ce():
         losses.patch_loss(jnp.asarray(logits), jnp.asarray(labels), jnp.asarray(valid), "focal")
 
 
+def test_bilinear_patch_targets_match_a_tent_over_every_patch_centre():
+    """Reference: each patch's weight is prod over axes of max(0, 1 - |clip(u) - centre| / stride), the
+    position clipped to the outermost centres; the hard label's patch is always among the four."""
+    image_hw, stride = (24, 40), 8  # a 3 x 5 grid
+    rng = np.random.default_rng(3)
+    uv = np.concatenate([rng.uniform(-0.5, [39.5, 23.5], (40, 2)), [[3.5, 3.5], [0.0, 0.0], [39.0, 23.0], [7.5, 11.5]]])
+    classes, weights = losses.bilinear_patch_targets(jnp.asarray(uv, jnp.float32), image_hw, stride)
+    grid_h, grid_w = 3, 5
+    got = np.zeros((len(uv), 1 + grid_h * grid_w))
+    np.add.at(got, (np.repeat(np.arange(len(uv)), 4), np.asarray(classes).reshape(-1)), np.asarray(weights).reshape(-1))
+    centre_x, centre_y = np.arange(grid_w) * stride + 3.5, np.arange(grid_h) * stride + 3.5
+    tent_x = np.maximum(0, 1 - np.abs(np.clip(uv[:, :1], 3.5, centre_x[-1]) - centre_x) / stride)  # [N, 5]
+    tent_y = np.maximum(0, 1 - np.abs(np.clip(uv[:, 1:], 3.5, centre_y[-1]) - centre_y) / stride)  # [N, 3]
+    expected = np.zeros_like(got)
+    expected[:, 1:] = (tent_y[:, :, None] * tent_x[:, None, :]).reshape(len(uv), -1)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    hard, _ = heads.patch_coordinates(jnp.asarray(uv, jnp.float32), image_hw, stride)
+    assert np.all(got[np.arange(len(uv)), np.asarray(hard)] > 0.2)
+    np.testing.assert_allclose(got[-4, 1], 1.0)  # at a patch centre the target is that patch alone
+
+
+def test_soft_patch_targets_replace_only_the_in_image_points_cross_entropy():
+    rng = np.random.default_rng(4)
+    logits = rng.normal(size=(6, 5)).astype(np.float32) * 2
+    labels = np.array([0, 1, 2, 0, 4, 3])
+    valid = np.array([1, 1, 1, 1, 1, 0], bool)
+    classes = np.array([[1, 2, 3, 4]] * 6)
+    weights = np.array([[0.25, 0.25, 0.25, 0.25], [0.5, 0.5, 0, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0.1, 0.2, 0.3, 0.4],
+                        [1, 0, 0, 0]], np.float32)
+    prob = np.exp(logits - logits.max(1, keepdims=True)).astype(np.float64)
+    prob /= prob.sum(1, keepdims=True)
+    nll = np.where(labels > 0, -(weights * np.log(np.take_along_axis(prob, classes, 1))).sum(1), -np.log(prob[:, 0]))
+    args = (jnp.asarray(logits), jnp.asarray(labels), jnp.asarray(valid))
+    soft = (jnp.asarray(classes), jnp.asarray(weights))
+    joint, _ = losses.patch_loss(*args, "joint", 1.0, soft)
+    np.testing.assert_allclose(float(joint), nll[valid].mean(), rtol=1e-5)
+    factorised, _ = losses.patch_loss(*args, "factorised", 1.0, soft)
+    inside, outside = valid & (labels > 0), valid & (labels == 0)
+    p_in = 1 - prob[:, 0]
+    expected = 0.5 * (np.mean(-np.log(p_in[inside])) + np.mean(-np.log(prob[outside, 0]))) + np.mean(
+        nll[inside] + np.log(p_in[inside]))
+    np.testing.assert_allclose(float(factorised), expected, rtol=1e-5)
+    # row 2's weights are its own label: one-hot targets give the hard loss
+    one_hot = (jnp.asarray(classes), jnp.asarray(np.eye(4, dtype=np.float32)[np.clip(labels - 1, 0, 3)]))
+    np.testing.assert_allclose(float(losses.patch_loss(*args, "factorised", 1.0, one_hot)[0]),
+                               float(losses.patch_loss(*args, "factorised", 1.0)[0]), rtol=1e-6)
+
+
 def test_from_step_runs_the_term_only_from_its_start():
     calls = []
 
