@@ -329,6 +329,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.search_hypotheses = 2000  # eval.pnp=likelihood: minimal samples (over the retrieved submaps)
     config.eval.search_candidates = 256  # eval.pnp=likelihood: points per submap samples are drawn from
     config.eval.search_score = "gain"  # eval.pnp=likelihood: 'gain' | 'likelihood' (pose_search.SCORES)
+    # eval.pnp=likelihood: the search's last hill climbing on the score interpolated between patch centres
+    # (pose_search.smooth_pose_scores: continuous in the pose) instead of the piecewise constant one
+    config.eval.search_smooth = False
     config.eval.refine_rounds = 0  # eval.pnp=likelihood: render-and-compare rounds (localize.likelihood_pose)
     config.eval.refine_searches = 1  # eval.refine_rounds: pose searches per round, the most self-consistent kept
     # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and

@@ -171,7 +171,7 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     hypotheses=int(config.eval.search_hypotheses),
                                     candidates=int(config.eval.search_candidates), groups=groups[keep], seed=seed,
                                     score=str(config.eval.search_score), prior_pose=prior_pose,
-                                    prior_radius=prior_radius)
+                                    prior_radius=prior_radius, smooth=bool(config.eval.search_smooth))
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
     return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)

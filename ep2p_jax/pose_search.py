@@ -55,6 +55,46 @@ def point_classes(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: t
     return np.where(inside, 1 + row * grid_hw[1] + col, 0)
 
 
+def point_patch_weights(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: tuple[int, int], stride: int,
+                        grid_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The smooth counterpart of `point_classes`: the four patches whose centres surround each point's
+    projection and their bilinear weights (positions beyond the outermost centres give their weight to
+    the border patch), class 0 with weight 1 for points out of the image: (classes i64[H, N, 4],
+    weights f64[H, N, 4])."""
+    poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    hypotheses = len(poses)
+    cam = (poses[:, :3, :3].reshape(-1, 3) @ np.asarray(x3d, np.float64).T).reshape(hypotheses, 3, -1) + poses[:, :3, 3:]
+    z = cam[:, 2]
+    safe = np.where(z > 1e-3, z, 1.0)
+    u = K[0, 0] * cam[:, 0] / safe + K[0, 2]
+    v = K[1, 1] * cam[:, 1] / safe + K[1, 2]
+    height, width = image_hw
+    inside = (z > 1e-3) & (u >= 0) & (v >= 0) & (u < min(width, grid_hw[1] * stride)) & (v < min(height, grid_hw[0] * stride))
+    axes = []
+    for coordinate, cells in ((u, grid_hw[1]), (v, grid_hw[0])):
+        position = (np.where(inside, coordinate, 0.0) - (stride - 1) / 2.0) / stride
+        low = np.floor(position)
+        frac = position - low
+        index = np.clip(np.stack([low, low + 1], -1), 0, cells - 1).astype(np.int64)  # [H, N, 2]
+        axes.append((index, np.stack([1.0 - frac, frac], -1)))
+    (col, weight_x), (row, weight_y) = axes
+    classes = (1 + row[..., :, None] * grid_hw[1] + col[..., None, :]).reshape(hypotheses, -1, 4)
+    weights = (weight_y[..., :, None] * weight_x[..., None, :]).reshape(hypotheses, -1, 4)
+    outside = ~inside[..., None]
+    classes = np.where(outside, 0, classes)
+    weights = np.where(outside, np.array([1.0, 0.0, 0.0, 0.0]), weights)
+    return classes, weights
+
+
+def smooth_pose_scores(poses: np.ndarray, x3d: np.ndarray, table: np.ndarray, K: np.ndarray,
+                       image_hw: tuple[int, int], stride: int, grid_hw: tuple[int, int]) -> np.ndarray:
+    """`pose_scores` with each point's score interpolated bilinearly between the patch centres around its
+    projection (continuous in the pose, where the plain score is piecewise constant): f64[H]."""
+    classes, weights = point_patch_weights(poses, x3d, K, image_hw, stride, grid_hw)
+    values = np.take_along_axis(table[None], classes, axis=2)  # [H, N, 4]
+    return (values * weights).sum(axis=(1, 2))
+
+
 SCORES = ("likelihood", "gain")
 
 
@@ -118,7 +158,7 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
                 grid_hw: tuple[int, int], *, hypotheses: int = 2000, candidates: int = 256, seed: int = 0,
                 refine: bool = True, outlier_mass: float = OUTLIER_MASS,
                 groups: np.ndarray | None = None, score: str = "likelihood", prior_pose: np.ndarray | None = None,
-                prior_radius: tuple[float, float] = (3.0, 45.0)) -> SearchResult:
+                prior_radius: tuple[float, float] = (3.0, 45.0), smooth: bool = False) -> SearchResult:
     """The most likely pose T_cw of a camera K f[3, 3] given the points f[N, 3] and their class
     log-probabilities log_q f[N, 1 + P] (see the module docstring). `candidates`: the points with the
     most probable best patch, from which minimal samples are drawn (weighted by that probability).
@@ -126,7 +166,8 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     group, each group its share of the hypotheses and its own `candidates`; the likelihood reads all
     points. `score`: "likelihood" | "gain" (the module docstring); SearchResult.log_likelihood is that score.
     prior_pose T_cw f[4, 4] (e.g. the retrieved submap's own camera): only poses within prior_radius
-    (metres, degrees) of it are considered."""
+    (metres, degrees) of it are considered. smooth: the final hill climbing on `smooth_pose_scores`
+    (SearchResult.log_likelihood is then that score)."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
     table = score_table(log_q, score, outlier_mass)
@@ -182,7 +223,10 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
             candidate_score = float(pose_scores(candidate[None], x3d, table, K, image_hw, stride, grid_hw)[0])
             if candidate_score > best_score:
                 pose, best_score = candidate, candidate_score
-        pose, best_score = _local_search(pose, best_score, x3d, table, K, image_hw, stride, grid_hw, rng)
+        scorer = smooth_pose_scores if smooth else pose_scores
+        if smooth:
+            best_score = float(scorer(pose[None], x3d, table, K, image_hw, stride, grid_hw)[0])
+        pose, best_score = _local_search(pose, best_score, x3d, table, K, image_hw, stride, grid_hw, rng, scorer)
     return SearchResult(pose, best_score, len(poses))
 
 
@@ -198,9 +242,9 @@ LOCAL_ROUNDS = 10  # random perturbations of the camera, shrinking from 0.2 m / 
 LOCAL_SAMPLES = 64
 
 
-def _local_search(pose, score, x3d, table, K, image_hw, stride, grid_hw, rng):
-    """Hill climbing on the (piecewise constant) likelihood: each round tries LOCAL_SAMPLES small
-    motions of the camera and keeps the best when it is more likely."""
+def _local_search(pose, score, x3d, table, K, image_hw, stride, grid_hw, rng, scorer=pose_scores):
+    """Hill climbing on the score (`pose_scores`, piecewise constant, or `smooth_pose_scores`): each round
+    tries LOCAL_SAMPLES small motions of the camera and keeps the best when it scores higher."""
     for round_index in range(LOCAL_ROUNDS):
         scale = 0.5 ** (round_index // 2)
         rotvecs = rng.normal(size=(LOCAL_SAMPLES, 3)) * np.deg2rad(2.0) * scale
@@ -209,7 +253,7 @@ def _local_search(pose, score, x3d, table, K, image_hw, stride, grid_hw, rng):
         moves[:, :3, :3] = [cv2.Rodrigues(r)[0] for r in rotvecs]
         moves[:, :3, 3] = shifts
         candidates = moves @ pose
-        scores = pose_scores(candidates, x3d, table, K, image_hw, stride, grid_hw)
+        scores = scorer(candidates, x3d, table, K, image_hw, stride, grid_hw)
         best = int(np.argmax(scores))
         if scores[best] > score:
             pose, score = candidates[best], float(scores[best])

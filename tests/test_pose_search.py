@@ -93,3 +93,46 @@ def test_gain_scores_only_the_points_a_pose_sees_against_chance():
     away[:3, :3] = cv2.Rodrigues(np.array([0.0, np.pi, 0.0]))[0] @ pose[:3, :3]  # looking the other way: sees nothing
     scores = pose_search.pose_scores(np.stack([pose, away]), world, table, K, IMAGE_HW, STRIDE, GRID_HW)
     assert scores[1] == 0.0 and scores[0] > 0.0
+
+
+def test_smooth_scores_match_a_tent_loop_and_agree_with_the_plain_score_at_patch_centres():
+    """Reference: OpenCV's projection, each patch's weight the product over axes of max(0, 1 - |clip(u) -
+    centre| / stride) (clipped to the outermost centres), points out of the image class 0."""
+    world, pose = _scene(4, 300)
+    table = pose_search.score_table(_noisy_log_q(_class_loop(world, pose), 0.5, 4), "gain")
+    shifted = pose.copy()
+    shifted[1, 3] += 0.03
+    got = pose_search.smooth_pose_scores(np.stack([pose, shifted]), world, table, K, IMAGE_HW, STRIDE, GRID_HW)
+    centres = np.arange(GRID_HW[1]) * STRIDE + (STRIDE - 1) / 2.0
+    for score, candidate in zip(got, (pose, shifted)):
+        uv, _ = cv2.projectPoints(world, cv2.Rodrigues(candidate[:3, :3])[0], candidate[:3, 3], K, None)
+        depth = world @ candidate[2, :3] + candidate[2, 3]
+        expected = 0.0
+        for i, ((u, v), z) in enumerate(zip(uv[:, 0], depth)):
+            if not (z > 1e-3 and 0 <= u < 128 and 0 <= v < 128):
+                expected += table[i, 0]
+                continue
+            tent_u = np.maximum(0, 1 - np.abs(np.clip(u, centres[0], centres[-1]) - centres) / STRIDE)
+            tent_v = np.maximum(0, 1 - np.abs(np.clip(v, centres[0], centres[-1]) - centres) / STRIDE)
+            expected += float((np.outer(tent_v, tent_u).reshape(-1) * table[i, 1:]).sum())
+        np.testing.assert_allclose(score, expected, rtol=1e-9)
+    # a point projected onto a patch centre scores that patch's value, as the plain score gives it
+    one = np.array([[0.0, 0.0, 4.0]])  # on the axis: (63.5, 63.5) with the principal point moved there
+    K_centre = K.copy()
+    K_centre[:2, 2] = (STRIDE * 3 + (STRIDE - 1) / 2.0)
+    plain = pose_search.pose_scores(np.eye(4)[None], one, table[:1], K_centre, IMAGE_HW, STRIDE, GRID_HW)
+    smooth = pose_search.smooth_pose_scores(np.eye(4)[None], one, table[:1], K_centre, IMAGE_HW, STRIDE, GRID_HW)
+    np.testing.assert_allclose(smooth, plain, rtol=1e-12)
+    # continuous: a 1 mm move changes it by little, where the plain score can jump by a whole patch's value
+    nudged = pose.copy()
+    nudged[0, 3] += 1e-3
+    pair = pose_search.smooth_pose_scores(np.stack([pose, nudged]), world, table, K, IMAGE_HW, STRIDE, GRID_HW)
+    assert abs(pair[1] - pair[0]) < 0.05 * np.abs(table).max()
+
+
+def test_smooth_search_recovers_the_pose_from_noisy_distributions():
+    world, pose = _scene(2)
+    log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 2)
+    found = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=1500, seed=0, smooth=True)
+    position, rotation = geometry.pose_errors(found.pose, pose)
+    assert position < 0.15 and rotation < 1.0, (position, rotation)
