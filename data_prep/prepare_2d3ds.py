@@ -1,18 +1,22 @@
 """Stanford 2D-3D-S (+ S3DIS clouds) -> benchmark format, reproducing the official preprocessing
 (docs/design.md 4): per area, view sampling by angle (test 15 deg, train 30 deg), and per kept image
 a submap of the area cloud with 0 < z < 10 m inside the image (depth back-projection for the
---use_depth areas), padded / voxel-grid downsampled to --pc_points.
+--use_depth areas), padded / voxel-grid downsampled to --pc_points, with its point colours.
 
     python -m data_prep.prepare_2d3ds --data_path RAW --s3dis_path S3DIS --save_path OUT
 
 Writes OUT/<area>/image/<name>.png (symlinks, or copies with --copy_images), OUT/<area>/
 pointcloud/<name>.npy and OUT/files_<fold>_30_15/<area>_{train,test}.txt for each fold (and
 OUT/files_30_15/), areas named "1".."6" (5 = area_5a + area_5b) as the official code does.
+Beside each submap OUT/<area>/pointcloud_rgb/<name>.npy holds its colours (docs/design.md 4):
+the S3DIS scan colours, or the rgb image's at the back-projected pixels; none for an area whose
+S3DIS .mat points have no r g b columns.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import re
 import sys
 import time
@@ -26,6 +30,7 @@ from data_prep import common
 from data_prep import prepare_runtime as runtime
 from data_prep import raw_2d3ds, raw_s3dis
 from data_prep.prepare_runtime import PreparationError
+from ep2p_jax.data import benchmark as benchmark_format  # NumPy/OpenCV only: safe before a fork
 
 FOLDS = ("12346_5", "1356_24", "245_136")  # train areas _ test areas (the paper's three folds)
 SETTINGS_FILE = "prepare_2d3ds.json"
@@ -82,12 +87,28 @@ class SubmapJob:
     view: raw_2d3ds.View
     image_target: Path
     submap_path: Path
+    colour_path: Path
     from_depth: bool
     build_submap: bool
 
 
+def _depth_points(view: raw_2d3ds.View, image_hw: tuple[int, int], max_depth: float):
+    """Back-projected depth pixels f64[n, 3] and their colours u8[n, 3] in the rgb image."""
+    depth = raw_2d3ds.read_depth(view.depth_path, image_hw)
+    points, pixels = raw_2d3ds.backproject_depth(depth, view.pose_cw, view.K, max_depth, return_mask=True)
+    return points, raw_2d3ds.read_rgb(view.rgb_path, image_hw)[pixels]
+
+
+def _map_points(view: raw_2d3ds.View, image_hw: tuple[int, int], max_depth: float):
+    """Area cloud points in the frustum f64[n, 3] and their colours u8[n, 3] (None: the cloud has none)."""
+    index, colours = runtime.worker_state()
+    points, rows = index.frustum_points(view.pose_cw, view.K, image_hw, max_depth, return_index=True)
+    return points, None if colours is None else colours[rows]
+
+
 def prepare_job(job: SubmapJob, args) -> dict:
-    """Image link/copy, then the submap (area cloud frustum, or depth back-projection)."""
+    """Image link/copy, then the submap (area cloud frustum, or depth back-projection) and, when
+    the source has them, its colours."""
     view = job.view
     image_hw = runtime.png_size(view.rgb_path)
     if args.img_h > 0 and args.img_w > 0 and image_hw != (args.img_h, args.img_w):
@@ -96,16 +117,16 @@ def prepare_job(job: SubmapJob, args) -> dict:
     runtime.ensure_image(view.rgb_path, job.image_target, args.copy_images)
     if not job.build_submap:
         return {"label": job.label, "written": False}
-    if job.from_depth:
-        depth = raw_2d3ds.read_depth(view.depth_path, image_hw)
-        points = raw_2d3ds.backproject_depth(depth, view.pose_cw, view.K, args.visible_distance)
-    else:
-        points = runtime.worker_state().frustum_points(view.pose_cw, view.K, image_hw, args.visible_distance)
+    points, colours = (_depth_points if job.from_depth else _map_points)(view, image_hw, args.visible_distance)
     if len(points) == 0:
         source = f"valid depth in {view.depth_path}" if job.from_depth else "S3DIS point"
         raise PreparationError(f"{job.label}: no {source} within {args.visible_distance} m inside the image")
-    submap = common.make_submap(points, args.pc_points, runtime.job_rng(job.label))
-    runtime.save_submap(job.submap_path, submap)
+    rng = runtime.job_rng(job.label)  # the same draws with or without colours: the points do not change
+    if colours is None:
+        submap, submap_colours = common.make_submap(points, args.pc_points, rng), None
+    else:
+        submap, submap_colours = common.make_submap(points, args.pc_points, rng, attributes=colours)
+    runtime.save_submap(job.submap_path, submap, job.colour_path, submap_colours)
     return {"label": job.label, "written": True, "frustum_points": len(points),
             "padded": len(points) < args.pc_points}
 
@@ -124,14 +145,24 @@ def _read_room(path: Path):
     return raw_s3dis.read_room_txt(path)
 
 
-def load_area_map(area: str, args) -> tuple[common.BlockIndex, list]:
+def load_area_map(area: str, args) -> tuple[tuple[common.BlockIndex, np.ndarray | None], list]:
+    """((block index of the area cloud, its colours u8[N, 3] or None), repaired (file, line) list)."""
     cache = Path(args.cache_path) if args.cache_path else None
-    cloud, repaired = raw_s3dis.load_area_cloud(
+    cloud, colours, repaired = raw_s3dis.load_area_cloud(
         Path(args.s3dis_path), area, cache,
         lambda files: runtime.run_jobs(_read_room, files, args.process, f"area {area}: S3DIS rooms", ordered=True))
     for path, line in repaired:
         tqdm.write(f"note: repaired the known corrupt line {path}:{line} (NUL byte)")
-    return common.BlockIndex.build(cloud, args.block_size), repaired
+    if colours is None:
+        tqdm.write(f"note: area {area}: the S3DIS .mat points have no r g b columns; "
+                   f"no {benchmark_format.COLOUR_DIR} written")
+    return (common.BlockIndex.build(cloud, args.block_size), colours), repaired
+
+
+def _needs_build(submap_path: Path, colour_path: Path | None, args) -> bool:
+    """Whether a submap is (re)built: --overwrite, or it (or, given colour_path, its colours) is
+    missing or incomplete."""
+    return args.overwrite or not runtime.submap_is_complete(submap_path, args.pc_points, colour_path)
 
 
 def prepare_area(area: str, save_path: Path, args) -> tuple[dict, dict]:
@@ -141,19 +172,23 @@ def prepare_area(area: str, save_path: Path, args) -> tuple[dict, dict]:
     train, test = common.split_by_angle(
         keys, np.stack([view.pose_cw for view in views]), seed=SPLIT_SEED, max_count=TEST_MAX_COUNT,
         max_ratio=TEST_MAX_RATIO, test_angle_deg=args.test_angle, train_angle_deg=args.train_angle)
-    runtime.remove_stale_temporaries([save_path / area / "image", save_path / area / "pointcloud"])
+    runtime.remove_stale_temporaries([save_path / area / folder
+                                      for folder in ("image", "pointcloud", benchmark_format.COLOUR_DIR)])
     from_depth = area in args.use_depth
     jobs = []
     for index in sorted(train + test):
         view = views[index]
         submap_path = save_path / area / "pointcloud" / f"{view.name}.npy"
+        colour_path = Path(benchmark_format.colour_path(submap_path))
         jobs.append(SubmapJob(
             label=f"{area}/{view.name}", view=view, image_target=save_path / area / "image" / f"{view.name}.png",
-            submap_path=submap_path, from_depth=from_depth,
-            build_submap=args.overwrite or not runtime.submap_is_complete(submap_path, args.pc_points)))
+            submap_path=submap_path, colour_path=colour_path, from_depth=from_depth,
+            build_submap=_needs_build(submap_path, colour_path, args)))  # colours assumed until the map says
     area_map, repaired = None, []
     if not from_depth and any(job.build_submap for job in jobs):
         area_map, repaired = load_area_map(area, args)
+        if area_map[1] is None:  # a cloud without colours: a complete submap lacks nothing
+            jobs = [dataclasses.replace(job, build_submap=_needs_build(job.submap_path, None, args)) for job in jobs]
     results = runtime.run_jobs(_JobRunner(args), jobs, args.process, f"area {area}: submaps", state=area_map)
     by_index = {index: job for index, job in zip(sorted(train + test), jobs)}
 

@@ -134,17 +134,29 @@ def ensure_image(source: Path, target: Path, copy: bool) -> bool:
     return True
 
 
-def submap_is_complete(path: Path, num_points: int) -> bool:
-    """True iff `path` holds a finite float64 [num_points, 3] array (a finished submap)."""
+def submap_is_complete(path: Path, num_points: int, colour_path: Path | None = None) -> bool:
+    """True iff `path` holds a finite float64 [num_points, 3] array (a finished submap) and,
+    given colour_path, that file holds uint8 [num_points, 3] (its point colours)."""
     try:
         points = np.load(path, mmap_mode="r", allow_pickle=False)
+        colours = None if colour_path is None else np.load(colour_path, mmap_mode="r", allow_pickle=False)
     except (OSError, ValueError, EOFError):
         return False
-    return (points.dtype == np.float64 and points.shape == (num_points, 3)
-            and bool(np.isfinite(points).all()))
+    return (points.dtype == np.float64 and points.shape == (num_points, 3) and bool(np.isfinite(points).all())
+            and (colours is None or colours.dtype == np.uint8 and colours.shape == (num_points, 3)))
 
 
-def save_submap(path: Path, points: np.ndarray) -> None:
+def save_submap(path: Path, points: np.ndarray, colour_path: Path | None = None,
+                colours: np.ndarray | None = None) -> None:
+    """Atomically write a submap f[M, 3] and, given colour_path, its colours there (f[M, 3] in
+    0-255, rounded to uint8), or with colours None remove an earlier run's colour file there (it
+    would not fit the new points). Colours first, the submap last (as prepare_colmap): the
+    submap file marks the pair complete."""
+    if colour_path is not None:
+        if colours is None:
+            Path(colour_path).unlink(missing_ok=True)
+        else:
+            atomic_save_npy(colour_path, np.clip(np.rint(colours), 0, 255).astype(np.uint8))
     atomic_save_npy(path, np.asarray(points, dtype=np.float64))
 
 

@@ -136,13 +136,26 @@ def read_depth(path: Path, image_hw: tuple[int, int]) -> np.ndarray:
     return depth
 
 
-def backproject_depth(depth: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, max_depth: float) -> np.ndarray:
+def read_rgb(path: Path, image_hw: tuple[int, int]) -> np.ndarray:
+    """Colour image u8[H, W, 3], RGB order (OpenCV reads BGR; an alpha channel is dropped)."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise PreparationError(f"cannot read image {path} (missing or not an image)")
+    if bgr.shape[:2] != tuple(image_hw):
+        raise PreparationError(f"{path}: image is {bgr.shape[0]}x{bgr.shape[1]}, expected {image_hw[0]}x{image_hw[1]}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def backproject_depth(depth: np.ndarray, pose_cw: np.ndarray, K: np.ndarray, max_depth: float,
+                      return_mask: bool = False):
     """World points f64[n, 3] of the pixels with 0 < depth < max_depth (pixel centres at
-    integer coordinates, as the official back-projection)."""
+    integer coordinates, as the official back-projection), in row-major pixel order; with
+    return_mask also bool[H, W], those pixels (so `image[mask]` is their colours, row by row)."""
     height, width = depth.shape
     v, u = np.mgrid[0:height, 0:width]
     keep = np.isfinite(depth) & (depth > 0) & (depth < max_depth)
     z = depth[keep]
     cam = np.stack([(u[keep] - K[0, 2]) / K[0, 0] * z, (v[keep] - K[1, 2]) / K[1, 1] * z, z], axis=1)
     camera_to_world = np.linalg.inv(pose_cw)
-    return cam @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+    points = cam @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+    return (points, keep) if return_mask else points

@@ -3,7 +3,8 @@ files `Area_N/<room>/<room>.txt` (lines `x y z r g b`), or the `.mat` v7.3 file 
 installed; cached as .npy so that a rerun does not parse ~45 M text lines per area again.
 
 The non-aligned v1.2 shares its frame with the 2D-3D-S camera poses (the Aligned_Version
-rotates every room, so it does not). Only coordinates are kept.
+rotates every room, so it does not). Coordinates and colours (u8 RGB) are kept; a .mat file
+whose point matrices have no r g b columns gives no colours.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from data_prep.prepare_runtime import PreparationError
 TEXT_FOLDER = "Stanford3dDataset_v1.2"
 MAT_FILE = "Stanford3dDataset_v1.2.mat"
 ALIGNED_FOLDER = "Stanford3dDataset_v1.2_Aligned_Version"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: the colours are cached too
 
 
 def _first_bad_line(path: Path, lines: list[bytes]) -> str:
@@ -52,8 +53,26 @@ def _repair_nul(line: bytes) -> bytes | None:
     return None
 
 
-def read_room_txt(path: Path) -> tuple[np.ndarray, list[int]]:
-    """Coordinates f64[n, 3] of one S3DIS text file, and the line numbers repaired (NUL)."""
+def _file_line(data: bytes, row: int) -> int:
+    """1-based line of `data` holding data row `row` (np.loadtxt skips blank and comment-only lines)."""
+    lines = data.split(b"\n")
+    return [number for number, line in enumerate(lines, start=1) if line.split(b"#")[0].split()][row]
+
+
+def _checked_colours(rgb: np.ndarray, locate) -> np.ndarray:
+    """u8[n, 3] of the colours f[n, 3] (S3DIS stores integers: rounded). The first row that is
+    not three values in [0, 255] (NaN fails both bounds) raises, placed by `locate(row)`."""
+    bad = ~((rgb >= 0) & (rgb <= 255)).all(axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise PreparationError(f"{locate(row)}: colour {' '.join(f'{c:g}' for c in rgb[row])} "
+                               f"is not r g b in [0, 255]")
+    return np.rint(rgb).astype(np.uint8)
+
+
+def read_room_txt(path: Path) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Coordinates f64[n, 3] and colours u8[n, 3] of one S3DIS text file, and the line numbers
+    repaired (NUL)."""
     try:
         data = path.read_bytes()
     except OSError as error:
@@ -84,7 +103,8 @@ def read_room_txt(path: Path) -> tuple[np.ndarray, list[int]]:
     if not np.isfinite(values[:, :3]).all():
         bad = int(np.flatnonzero(~np.isfinite(values[:, :3]).all(axis=1))[0]) + 1
         raise PreparationError(f"{path}: non-finite coordinate on data line {bad}")
-    return np.ascontiguousarray(values[:, :3]), repaired
+    colours = _checked_colours(values[:, 3:], lambda row: f"{path}:{_file_line(data, row)}")
+    return np.ascontiguousarray(values[:, :3]), colours, repaired
 
 
 def locate_source(s3dis_path: Path) -> tuple[str, Path]:
@@ -123,8 +143,9 @@ def room_files(root: Path, area: str) -> list[Path]:
     return files
 
 
-def read_mat_area(path: Path, area: str) -> np.ndarray:
-    """Area cloud from Stanford3dDataset_v1.2.mat (MATLAB v7.3 = HDF5) with h5py.
+def read_mat_area(path: Path, area: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Area cloud f64[N, 3] and colours u8[N, 3] from Stanford3dDataset_v1.2.mat (MATLAB v7.3 =
+    HDF5) with h5py; colours None unless every points matrix has the 6 columns x y z r g b.
 
     Layout as the official reader (mat73) sees it: Area(i).name, Area(i).Disjoint_Space(j)
     .object(k).points. In v7.3 a field of a struct array is a dataset of object references, a
@@ -159,10 +180,14 @@ def read_mat_area(path: Path, area: str) -> np.ndarray:
             for place in elements(handle, space) if isinstance(space, h5py.Dataset) else [space]:
                 for item in elements(handle, place["object"]):
                     for points in elements(handle, item["points"]):
-                        parts.append(np.asarray(points[()], dtype=np.float64).T[:, :3])
+                        parts.append(np.asarray(points[()], dtype=np.float64).T)
     if not parts:
         raise PreparationError(f"{path}: Area_{area} has no points")
-    return np.ascontiguousarray(np.concatenate(parts))
+    cloud = np.ascontiguousarray(np.concatenate([part[:, :3] for part in parts]))
+    if any(part.shape[1] != 6 for part in parts):
+        return cloud, None
+    rgb = np.concatenate([part[:, 3:] for part in parts])
+    return cloud, _checked_colours(rgb, lambda row: f"{path}: Area_{area} point {row}")
 
 
 def _signature(kind: str, source: Path, files: list[Path]) -> dict:
@@ -171,8 +196,10 @@ def _signature(kind: str, source: Path, files: list[Path]) -> dict:
             "files": len(listed), "bytes": sum(path.stat().st_size for path in listed)}
 
 
-def load_area_cloud(s3dis_path: Path, area: str, cache_path: Path | None, read_rooms) -> tuple[np.ndarray, list]:
-    """Area N cloud f64[N, 3] and the repaired (file, line) list; cached under cache_path.
+def load_area_cloud(s3dis_path: Path, area: str, cache_path: Path | None,
+                    read_rooms) -> tuple[np.ndarray, np.ndarray | None, list]:
+    """Area N cloud f64[N, 3], its colours u8[N, 3] (None: the source has none) and the repaired
+    (file, line) list; cached under cache_path.
 
     read_rooms(list of room files) -> list of read_room_txt results (lets the caller parallelise).
     """
@@ -181,19 +208,27 @@ def load_area_cloud(s3dis_path: Path, area: str, cache_path: Path | None, read_r
     signature = _signature(kind, source, files)
     if cache_path is not None:
         cloud_file = cache_path / f"s3dis_area_{area}.npy"
+        colour_file = cache_path / f"s3dis_area_{area}_rgb.npy"
         meta_file = cache_path / f"s3dis_area_{area}.json"
         try:
-            if json.loads(meta_file.read_text(encoding="utf-8")) == signature:
-                return np.load(cloud_file, allow_pickle=False), []
+            meta = json.loads(meta_file.read_text(encoding="utf-8"))
+            cached_colours = isinstance(meta, dict) and meta.pop("colours", False)  # the rest: signature
+            if meta == signature:
+                colours = np.load(colour_file, allow_pickle=False) if cached_colours else None
+                return np.load(cloud_file, allow_pickle=False), colours, []
         except (OSError, ValueError):
             pass  # no or stale cache: rebuild
     if kind == "txt":
         results = read_rooms(files)
-        cloud = np.concatenate([points for points, _ in results])
-        repaired = [(str(path), line) for path, (_, lines) in zip(files, results) for line in lines]
+        cloud = np.concatenate([points for points, _, _ in results])
+        colours = np.concatenate([rgb for _, rgb, _ in results])
+        repaired = [(str(path), line) for path, (_, _, lines) in zip(files, results) for line in lines]
     else:
-        cloud, repaired = read_mat_area(source, area), []
+        (cloud, colours), repaired = read_mat_area(source, area), []
     if cache_path is not None:
         atomic_save_npy(cloud_file, cloud)
-        atomic_write_json(meta_file, signature)  # after the cloud: a torn cache is never trusted
-    return cloud, repaired
+        if colours is not None:
+            atomic_save_npy(colour_file, colours)
+        # after the arrays: a torn cache is never trusted
+        atomic_write_json(meta_file, dict(signature, colours=colours is not None))
+    return cloud, colours, repaired

@@ -3,7 +3,8 @@
 The fixture is written in the exact raw formats (area_N/data/{rgb,pose,depth} with pose json,
 uint16 depth png in metres * 512 with 65535 holes, Stanford3dDataset_v1.2/Area_N/<room>/<room>.txt
 with `x y z r g b` lines and the known NUL-corrupted line, area_5b poses in their own frame);
-the outputs are read back through ep2p_jax.data.benchmark and checked geometrically.
+the outputs are read back through ep2p_jax.data.benchmark and checked geometrically, and their
+point colours against the S3DIS rows and rgb pixels they come from.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from _box_scene import BoxScene, depth_agreement, lookup
-from data_prep import raw_2d3ds
+from data_prep import raw_2d3ds, raw_s3dis
 from data_prep.prepare_2d3ds import main as prepare_main
 from data_prep.prepare_runtime import PreparationError
 from ep2p_jax import geometry, ipr
@@ -259,16 +260,23 @@ def test_rerun_skips_finished_outputs_and_repairs_the_rest(data, tmp_path):
     clouds = sorted((out / "1" / "pointcloud").glob("*.npy"))
     original = {path.name: path.read_bytes() for path in clouds}
     before = {path.name: path.stat().st_mtime_ns for path in clouds}
+    colours = {path.name: Path(benchmark.colour_path(path)) for path in clouds}
+    original_colours = {name: path.read_bytes() for name, path in colours.items()}
     clouds[0].write_bytes(b"\x93NUMPY torn")
     (out / "1" / "image" / (clouds[1].stem + ".png")).unlink()
     (out / "1" / "pointcloud" / "x.npy.tmp-77").write_bytes(b"")
+    colours[clouds[2].name].unlink()  # a submap without its colours is rebuilt too
+    colours[clouds[3].name].write_bytes(b"\x93NUMPY torn")
+    (out / "1" / "pointcloud_rgb" / "x.npy.tmp-78").write_bytes(b"")
     prepare_main(common_args(data, out, "--areas", "1,2,5", "--process", "1"))
     assert all(path.read_bytes() == original[path.name] for path in clouds)
-    assert all(path.stat().st_mtime_ns == before[path.name] for path in clouds[1:])
+    assert all(path.read_bytes() == original_colours[name] for name, path in colours.items())
+    assert all(path.stat().st_mtime_ns == before[path.name] for path in clouds[1:2] + clouds[4:])
     assert (out / "1" / "image" / (clouds[1].stem + ".png")).is_symlink()
     assert not (out / "1" / "pointcloud" / "x.npy.tmp-77").exists()
+    assert not (out / "1" / "pointcloud_rgb" / "x.npy.tmp-78").exists()
     summary = json.loads((out / "prepare_2d3ds_summary.json").read_text())
-    assert [summary["groups"][a]["written"] for a in ("1", "2", "5")] == [1, 0, 0]
+    assert [summary["groups"][a]["written"] for a in ("1", "2", "5")] == [3, 0, 0]
 
 
 def test_run_stopped_by_an_error_resumes_to_the_same_outputs(data, tmp_path):
@@ -291,7 +299,9 @@ def test_run_stopped_by_an_error_resumes_to_the_same_outputs(data, tmp_path):
     depth.write_bytes(kept)
     prepare_main(argv)
     assert all(path.stat().st_mtime_ns == mtime for path, mtime in before.items())
-    for reference in sorted(data["out"].glob("*/pointcloud/*.npy")) + sorted(data["out"].glob("files_*/*.txt")):
+    references = [sorted(data["out"].glob(pattern)) for pattern in ("*/pointcloud/*.npy", "*/pointcloud_rgb/*.npy",
+                                                                    "files_*/*.txt")]
+    for reference in sum(references, []):
         assert (out / reference.relative_to(data["out"])).read_bytes() == reference.read_bytes(), reference
 
 
@@ -313,6 +323,7 @@ def first(folder: Path, pattern: str) -> Path:
     ("pose_bad_json", r"_pose\.json:1: invalid json"),
     ("s3dis_bad_token", r"office_1\.txt:7: bad token 'abc'"),
     ("s3dis_short_line", r"office_1\.txt:9: expected 6 values \(x y z r g b\), got 5"),
+    ("s3dis_bad_colour", r"office_1\.txt:11: colour 12 256 3 is not r g b in \[0, 255\]$"),
     ("depth_missing", r"cannot read depth image .*_depth\.png"),
     ("depth_folder_missing", r"missing folder: .*area_5b/data/depth \(area 5 is in --use_depth\)"),
     ("image_size", r"image is 64x64, --img_h/--img_w say 1080x1080"),
@@ -333,13 +344,15 @@ def test_bad_inputs_fail_naming_the_file_and_line(data, tmp_path, case, pattern)
     elif case == "pose_bad_json":
         path = first(raw["raw"] / "area_1/data/pose", "*.json")
         path.write_text(path.read_text()[:-5])
-    elif case in ("s3dis_bad_token", "s3dis_short_line"):
+    elif case in ("s3dis_bad_token", "s3dis_short_line", "s3dis_bad_colour"):
         path = raw["s3dis"] / "Stanford3dDataset_v1.2/Area_1/office_1/office_1.txt"
         lines = path.read_text().splitlines()
         if case == "s3dis_bad_token":
             lines[6] = "1.0 2.0 abc 1 2 3"
-        else:
+        elif case == "s3dis_short_line":
             lines[8] = "1.0 2.0 3.0 1 2"
+        else:
+            lines[10] = "1.0 2.0 3.0 12 256 3"
         path.write_text("\n".join(lines) + "\n")
     elif case == "depth_missing":
         for path in (raw["raw"] / "area_5a/data/depth").glob("*.png"):
@@ -385,14 +398,131 @@ def write_matlab_v73(path: Path, areas: dict) -> None:
 
 
 def test_s3dis_mat_v73_is_read_when_h5py_is_installed(tmp_path):
-    from data_prep import raw_s3dis
-
     rng = np.random.default_rng(1)
-    rooms = {"Area_1": [[rng.random((5, 3))], [rng.random((4, 3)), rng.random((3, 3))]],
-             "Area_2": [[rng.random((6, 3))]]}
+
+    def cloud(n, columns):  # x y z (+ integer r g b)
+        return np.concatenate([rng.random((n, 3)), rng.integers(0, 256, (n, columns - 3))], axis=1)
+
+    rooms = {"Area_1": [[cloud(5, 6)], [cloud(4, 6), cloud(3, 6)]], "Area_2": [[cloud(6, 3)]],
+             "Area_4": [[cloud(2, 6), cloud(3, 3)]]}
     write_matlab_v73(tmp_path / "Stanford3dDataset_v1.2.mat", rooms)
-    cloud, _ = raw_s3dis.load_area_cloud(tmp_path, "1", None, read_rooms=None)
     expected = np.concatenate([part for room in rooms["Area_1"] for part in room])
-    np.testing.assert_array_equal(cloud, expected)
+    for cache in (None, tmp_path / "cache", tmp_path / "cache"):  # parsed, then written to and read from the cache
+        points, colours, _ = raw_s3dis.load_area_cloud(tmp_path, "1", cache, read_rooms=None)
+        np.testing.assert_array_equal(points, expected[:, :3])
+        assert colours.dtype == np.uint8
+        np.testing.assert_array_equal(colours, expected[:, 3:])
+    for area in ("2", "4"):  # a matrix without r g b: no colours for the whole area
+        points, colours, _ = raw_s3dis.load_area_cloud(tmp_path, area, tmp_path / "cache", read_rooms=None)
+        assert len(points) == sum(len(part) for room in rooms[f"Area_{area}"] for part in room)
+        assert colours is None
     with pytest.raises(PreparationError, match="no Area_3"):
         raw_s3dis.load_area_cloud(tmp_path, "3", None, read_rooms=None)
+
+
+def test_s3dis_cache_of_an_older_version_is_rebuilt(data, tmp_path):
+    """A cache written before the colours were kept (version 1: cloud only) is not trusted."""
+    cache = tmp_path / "cache"
+    points, colours, _ = raw_s3dis.load_area_cloud(data["s3dis"], "2", cache, lambda files: [
+        raw_s3dis.read_room_txt(path) for path in files])
+    meta_file = cache / "s3dis_area_2.json"
+    meta = json.loads(meta_file.read_text())
+    del meta["colours"]
+    meta_file.write_text(json.dumps(dict(meta, version=1)))
+    (cache / "s3dis_area_2_rgb.npy").unlink()
+    rebuilt = raw_s3dis.load_area_cloud(data["s3dis"], "2", cache, lambda files: [
+        raw_s3dis.read_room_txt(path) for path in files])
+    np.testing.assert_array_equal(rebuilt[0], points)
+    np.testing.assert_array_equal(rebuilt[1], colours)
+    np.testing.assert_array_equal(np.load(cache / "s3dis_area_2_rgb.npy"), colours)
+
+
+@pytest.mark.parametrize("line, message", [
+    ("1 2 3 12 256 3", "colour 12 256 3 is not r g b in [0, 255]"),
+    ("1 2 3 -1 0 0", "colour -1 0 0 is not r g b in [0, 255]"),
+    ("1 2 3 nan 0 0", "colour nan 0 0 is not r g b in [0, 255]"),
+    ("1 2 3 0 inf 0", "colour 0 inf 0 is not r g b in [0, 255]"),
+])
+def test_bad_colour_is_a_one_line_error_naming_the_file_line(tmp_path, line, message):
+    path = tmp_path / "room.txt"
+    path.write_text(f"0 0 0 1 2 3\n\n0 1 0 4 5 6\n{line}\n0 0 1 7 8 9\n")  # the blank line 2 counts
+    with pytest.raises(PreparationError) as caught:
+        raw_s3dis.read_room_txt(path)
+    assert str(caught.value) == f"{path}:4: {message}"
+    path.write_text("0 0 0 1 2 3\n\n0 1 0 4.4 254.6 255\n")
+    points, colours, _ = raw_s3dis.read_room_txt(path)
+    np.testing.assert_array_equal(points, [[0, 0, 0], [0, 1, 0]])
+    assert colours.dtype == np.uint8 and colours.tolist() == [[1, 2, 3], [4, 255, 255]]
+
+
+# ----------------------------------------------------------------------------- point colours
+
+def s3dis_rows(s3dis: Path, area: str) -> np.ndarray:
+    """x y z r g b f64[N, 6] of every room file of an S3DIS area (read here with np.loadtxt)."""
+    files = sorted((s3dis / "Stanford3dDataset_v1.2" / f"Area_{area}").glob("*/*.txt"))
+    return np.concatenate([np.loadtxt(path, ndmin=2) for path in files])
+
+
+NO_DOWNSAMPLING = 32768  # above every frustum of the fixture (the S3DIS rooms' at most ~17k points)
+
+
+def prepare_without_downsampling(data, out: Path, *extra: str) -> dict:
+    """A run whose submaps are only padded (every point is a source point): returns its summary."""
+    prepare_main(common_args(data, out, "--pc_points", str(NO_DOWNSAMPLING), "--process", "1", *extra))
+    summary = json.loads((out / "prepare_2d3ds_summary.json").read_text())
+    assert all(group["frustum_points"].get("max", 0) <= NO_DOWNSAMPLING for group in summary["groups"].values())
+    return summary
+
+
+def assert_colours_are_those_of_the_source_rows(out: Path, area: str, rows: np.ndarray) -> None:
+    """Every (x y z, r g b) of every submap is a source row: each point, duplicates included,
+    carries the colour of the S3DIS point it is."""
+    def row_set(values: np.ndarray) -> set:  # exact float64 rows (all values are copies of parsed ones)
+        return set(map(bytes, np.ascontiguousarray(values, np.float64)))
+
+    known = row_set(rows)
+    clouds = sorted((out / area / "pointcloud").glob("*.npy"))
+    assert clouds
+    for path in clouds:
+        points = benchmark.load_submap(path)
+        colours = benchmark.load_submap_colours(path, len(points))
+        assert row_set(np.concatenate([points, colours], axis=1)) <= known, path
+
+
+def test_every_submap_has_its_colours(data):
+    written = sorted(data["out"].glob("*/pointcloud/*.npy"))
+    assert len(written) == len(list(data["out"].glob("*/pointcloud_rgb/*.npy")))
+    for path in written:
+        assert benchmark.load_submap_colours(path, PC_POINTS).shape == (PC_POINTS, 3)
+
+
+def test_colours_follow_the_s3dis_points_and_the_depth_pixels(data, tmp_path):
+    out = tmp_path / "colours"
+    prepare_without_downsampling(data, out, "--areas", "1,5")
+    assert_colours_are_those_of_the_source_rows(out, "1", s3dis_rows(data["s3dis"], "1"))
+    for which in ("train", "test"):  # area 5 from depth: the rgb pixel each point was back-projected from
+        for entry in benchmark.read_split(out, SPLIT_DIRS[0], "5", which):
+            points = benchmark.load_submap(entry.pointcloud_path)
+            colours = benchmark.load_submap_colours(entry.pointcloud_path, len(points))
+            uv, _ = geometry.project(points, entry.pose_cw, entry.K)
+            pixels = np.rint(np.asarray(uv, np.float64)).astype(int)
+            rgb = cv2.cvtColor(cv2.imread(entry.image_path), cv2.COLOR_BGR2RGB)
+            np.testing.assert_array_equal(colours, rgb[pixels[:, 1], pixels[:, 0]])
+
+
+@pytest.mark.parametrize("columns", [6, 3])
+def test_colours_from_the_s3dis_mat_file(data, tmp_path, capsys, columns):
+    """Area 1 as a .mat file: with r g b columns the same colours as from the text files; without
+    them no colour files (noted), and a rerun keeps the complete submaps."""
+    rooms = [np.loadtxt(path, ndmin=2)[:, :columns]
+             for path in sorted((data["s3dis"] / "Stanford3dDataset_v1.2" / "Area_1").glob("*/*.txt"))]
+    write_matlab_v73(tmp_path / "Stanford3dDataset_v1.2.mat", {"Area_1": [[room] for room in rooms]})
+    out = tmp_path / "out"
+    extra = ("--areas", "1", "--s3dis_path", str(tmp_path), "--cache_path", str(tmp_path / "cache"))  # override common_args
+    prepare_without_downsampling(data, out, *extra)
+    if columns == 6:
+        assert_colours_are_those_of_the_source_rows(out, "1", np.concatenate(rooms))
+        return
+    assert "note: area 1: the S3DIS .mat points have no r g b columns" in capsys.readouterr().out
+    assert not (out / "1" / "pointcloud_rgb").exists()
+    assert prepare_without_downsampling(data, out, *extra)["groups"]["1"]["written"] == 0
