@@ -173,6 +173,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(config.eval.search_hypotheses) >= 1, "eval.search_hypotheses", "an integer >= 1")
     need(int(config.eval.search_candidates) >= 4, "eval.search_candidates", "an integer >= 4 (a minimal sample)")
     need(config.eval.search_score in ("gain", "likelihood"), "eval.search_score", "'gain' or 'likelihood'")
+    need(0 < config.eval.search_outlier_mass < 1, "eval.search_outlier_mass", "a probability in (0, 1)")
     need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
     need(int(config.eval.refine_searches) >= 1, "eval.refine_searches", "an integer >= 1")
     need(int(config.eval.start_views) >= 0, "eval.start_views", "an integer >= 0 (0 = off)")
@@ -332,6 +333,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # eval.pnp=likelihood: the search's last hill climbing on the score interpolated between patch centres
     # (pose_search.smooth_pose_scores: continuous in the pose) instead of the piecewise constant one
     config.eval.search_smooth = False
+    # eval.pnp=likelihood: eps, the floor of every point's class probability in the search's score
+    # (pose_search.OUTLIER_MASS: occlusion, clutter, a wrong classification); "gain" floors a point's
+    # gain at log(P eps)
+    config.eval.search_outlier_mass = 1e-3
     config.eval.refine_rounds = 0  # eval.pnp=likelihood: render-and-compare rounds (localize.likelihood_pose)
     config.eval.refine_searches = 1  # eval.refine_rounds: pose searches per round, the most self-consistent kept
     # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and

@@ -171,7 +171,8 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     hypotheses=int(config.eval.search_hypotheses),
                                     candidates=int(config.eval.search_candidates), groups=groups[keep], seed=seed,
                                     score=str(config.eval.search_score), prior_pose=prior_pose,
-                                    prior_radius=prior_radius, smooth=bool(config.eval.search_smooth))
+                                    prior_radius=prior_radius, smooth=bool(config.eval.search_smooth),
+                                    outlier_mass=float(config.eval.search_outlier_mass))
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
     return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)
@@ -184,7 +185,7 @@ def _self_score(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.
     image_hw = tuple(config.model.image_hw)
     keep = np.flatnonzero(valid)
     table = pose_search.score_table(np.asarray(log_prob, np.float64).reshape(len(points), -1)[keep],
-                                    str(config.eval.search_score))
+                                    str(config.eval.search_score), float(config.eval.search_outlier_mass))
     return float(pose_search.pose_scores(pose[None], points[keep], table, K, image_hw, model.stride,
                                          model.patch_grid(image_hw))[0])
 

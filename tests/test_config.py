@@ -72,6 +72,7 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("eval.start_views=-2", "eval.start_views"), ("loss.view_prior_dropout=1.0", "loss.view_prior_dropout"),
     ("loss.view_prior_dropout=0.3", "loss.view_prior_dropout"),  # the tiny model has no view prior
     ("loss.patch_targets=gaussian", "loss.patch_targets"),
+    ("eval.search_outlier_mass=0.0", "eval.search_outlier_mass"),
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])
