@@ -174,6 +174,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(config.eval.search_candidates) >= 4, "eval.search_candidates", "an integer >= 4 (a minimal sample)")
     need(config.eval.search_score in ("gain", "likelihood"), "eval.search_score", "'gain' or 'likelihood'")
     need(0 < config.eval.search_outlier_mass < 1, "eval.search_outlier_mass", "a probability in (0, 1)")
+    need(len(config.eval.refine_radius) == 2 and min(config.eval.refine_radius) > 0, "eval.refine_radius",
+         "(metres, degrees), both > 0")
     need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
     need(int(config.eval.refine_searches) >= 1, "eval.refine_searches", "an integer >= 1")
     need(int(config.eval.start_views) >= 0, "eval.start_views", "an integer >= 0 (0 = off)")
@@ -337,6 +339,12 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # (pose_search.OUTLIER_MASS: occlusion, clutter, a wrong classification); "gain" floors a point's
     # gain at log(P eps)
     config.eval.search_outlier_mass = 1e-3
+    # eval.refine_rounds: the first round's poses within (metres, degrees) of the estimate, every later
+    # round's radius 0.6 times the previous one (localize.REFINE_SHRINK) ...
+    config.eval.refine_radius = (2.0, 30.0)
+    # ... and with True the estimate itself is one of each round's hypotheses (pose_search.search_pose's
+    # start_at_prior): the round may refine it locally, and a tight radius always has a candidate
+    config.eval.refine_from_estimate = False
     config.eval.refine_rounds = 0  # eval.pnp=likelihood: render-and-compare rounds (localize.likelihood_pose)
     config.eval.refine_searches = 1  # eval.refine_rounds: pose searches per round, the most self-consistent kept
     # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and

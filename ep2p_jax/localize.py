@@ -152,13 +152,13 @@ def epnp_ransac(x2d: np.ndarray, x3d: np.ndarray, valid: np.ndarray, K: np.ndarr
 
 
 _GATHER = jax.jit(gather_retrieved)
-REFINE_RADIUS = (2.0, 30.0)  # eval.refine_rounds: the first round's poses within this of the estimate (m, deg) ...
+REFINE_RADIUS = (2.0, 30.0)  # the default eval.refine_radius: the first round's poses within this of the estimate (m, deg) ...
 REFINE_SHRINK = 0.6  # ... and every later round's radius this much smaller
 REFINE_SEED_STRIDE = 100003  # eval.refine_searches: search j of round r is seeded r + 1 + j * this
 
 
 def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.ndarray, log_prob: np.ndarray,
-            K: np.ndarray, k: int, seed: int, prior_pose=None, prior_radius=REFINE_RADIUS):
+            K: np.ndarray, k: int, seed: int, prior_pose=None, prior_radius=REFINE_RADIUS, start_at_prior=False):
     """`pose_search.search_pose` over the retrieved points (anchor frame) with eval.search_* settings:
     (pose_local f64[4, 4], score, inliers = points whose class under that pose is their most likely one, >= 1)."""
     log_prob = np.asarray(log_prob, np.float64).reshape(len(points), -1)
@@ -172,7 +172,8 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     candidates=int(config.eval.search_candidates), groups=groups[keep], seed=seed,
                                     score=str(config.eval.search_score), prior_pose=prior_pose,
                                     prior_radius=prior_radius, smooth=bool(config.eval.search_smooth),
-                                    outlier_mass=float(config.eval.search_outlier_mass))
+                                    outlier_mass=float(config.eval.search_outlier_mass),
+                                    start_at_prior=start_at_prior)
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
     return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)
@@ -250,12 +251,13 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     if log_prob is None:  # no search result and no database camera
         return pose, inliers
     for index in range(rounds):
-        radius = tuple(r * REFINE_SHRINK ** index for r in REFINE_RADIUS)
+        radius = tuple(float(r) * REFINE_SHRINK ** index for r in config.eval.refine_radius)
         best = None  # the most self-consistent of this round's searches: (score, pose, inliers, log_prob)
         for attempt in range(int(config.eval.refine_searches)):
             found, _, found_inliers = _search(config, points, valid, log_prob, K, k,
                                               seed=index + 1 + REFINE_SEED_STRIDE * attempt, prior_pose=pose,
-                                              prior_radius=radius)
+                                              prior_radius=radius,
+                                              start_at_prior=bool(config.eval.refine_from_estimate))
             if not np.all(np.isfinite(found)):
                 continue
             found_log_prob = reclassify(found)

@@ -158,7 +158,8 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
                 grid_hw: tuple[int, int], *, hypotheses: int = 2000, candidates: int = 256, seed: int = 0,
                 refine: bool = True, outlier_mass: float = OUTLIER_MASS,
                 groups: np.ndarray | None = None, score: str = "likelihood", prior_pose: np.ndarray | None = None,
-                prior_radius: tuple[float, float] = (3.0, 45.0), smooth: bool = False) -> SearchResult:
+                prior_radius: tuple[float, float] = (3.0, 45.0), smooth: bool = False,
+                start_at_prior: bool = False) -> SearchResult:
     """The most likely pose T_cw of a camera K f[3, 3] given the points f[N, 3] and their class
     log-probabilities log_q f[N, 1 + P] (see the module docstring). `candidates`: the points with the
     most probable best patch, from which minimal samples are drawn (weighted by that probability).
@@ -167,7 +168,9 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     points. `score`: "likelihood" | "gain" (the module docstring); SearchResult.log_likelihood is that score.
     prior_pose T_cw f[4, 4] (e.g. the retrieved submap's own camera): only poses within prior_radius
     (metres, degrees) of it are considered. smooth: the final hill climbing on `smooth_pose_scores`
-    (SearchResult.log_likelihood is then that score)."""
+    (SearchResult.log_likelihood is then that score). start_at_prior: prior_pose itself is one of the
+    hypotheses (render and compare: the refinement may start from the current estimate, and a search
+    confined near it always has a candidate)."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
     table = score_table(log_q, score, outlier_mass)
@@ -193,6 +196,8 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
             poses.append(pose)
     if poses and prior_pose is not None:
         poses = [pose for pose in poses if _near(pose, prior_pose, prior_radius)]
+    if start_at_prior and prior_pose is not None:
+        poses.append(np.asarray(prior_pose, np.float64))
     if not poses:
         return SearchResult(np.full((4, 4), np.nan), -np.inf, 0)
     poses = np.stack(poses)
