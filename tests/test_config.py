@@ -73,6 +73,7 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("loss.view_prior_dropout=0.3", "loss.view_prior_dropout"),  # the tiny model has no view prior
     ("loss.patch_targets=gaussian", "loss.patch_targets"),
     ("eval.search_outlier_mass=0.0", "eval.search_outlier_mass"),
+    ("eval.refine_radius=(0.0, 10.0)", "eval.refine_radius"),
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])

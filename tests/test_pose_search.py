@@ -136,3 +136,20 @@ def test_smooth_search_recovers_the_pose_from_noisy_distributions():
     found = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=1500, seed=0, smooth=True)
     position, rotation = geometry.pose_errors(found.pose, pose)
     assert position < 0.15 and rotation < 1.0, (position, rotation)
+
+
+def test_start_at_prior_gives_a_confined_search_the_estimate_to_refine():
+    world, pose = _scene(5)
+    log_q = _noisy_log_q(_class_loop(world, pose), 0.5, 5)
+    estimate = pose.copy()
+    estimate[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(3.0), 0.0]))[0] @ pose[:3, :3]
+    tight = (0.05, 0.5)  # no minimal sample lands this close to the estimate
+    common = dict(hypotheses=300, seed=0, score="gain", prior_pose=estimate, prior_radius=tight)
+    alone = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, **common)
+    assert not np.all(np.isfinite(alone.pose)) and alone.hypotheses == 0
+    found = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, start_at_prior=True, **common)
+    table = pose_search.score_table(log_q, "gain")
+    start = pose_search.pose_scores(estimate[None], world, table, K, IMAGE_HW, STRIDE, GRID_HW)[0]
+    assert found.hypotheses == 1 and found.log_likelihood >= start
+    # the hill climbing moves it toward the truth, past the radius the hypotheses were confined to
+    assert geometry.pose_errors(found.pose, pose)[1] < 1.5 < geometry.pose_errors(estimate, pose)[1]
