@@ -16,7 +16,8 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
   pays for them (one FPT block per level, a 3^3 first kernel, classifier hidden width 16);
 - localization by the pose search over the patch distributions with render-and-compare rounds
   (`eval.pnp=likelihood`, `eval.refine_rounds`), the only solver these distributions localize with,
-  the view prior at half its learned strength (`eval.view_prior_scale`).
+  the view prior at half its learned strength (`eval.view_prior_scale`), 6,000 minimal samples per
+  search and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`).
 The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
 did not move localization (docs/probes.md, session 7).
 """
@@ -61,4 +62,9 @@ def get_config():
     # leans less on that camera and the rounds move toward the truth (docs/probes.md, session 9: 31 against
     # 22 of 261 queries at (1 m, 5 deg) over three seeds)
     config.eval.view_prior_scale = 0.5
+    # the pose search with three times the minimal samples and a harsher floor on the probability of a point
+    # at a patch it finds unlikely (docs/probes.md, session 11: 48 against 31 of 261 queries at (1 m, 5 deg)
+    # over three benchmark seeds, every seed higher, with the model trained as before)
+    config.eval.search_hypotheses = 6000
+    config.eval.search_outlier_mass = 1e-6
     return config

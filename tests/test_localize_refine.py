@@ -90,11 +90,13 @@ def test_refine_searches_keep_the_most_self_consistent_search_of_each_round(monk
     scores = {0.0: 1.0, 1.0: 0.5, 2.0: 3.0, 3.0: 2.0, 4.0: 2.5, 5.0: 2.9, 6.0: 9.0}
     found_by_seed = {1: 1.0, 1 + localize.REFINE_SEED_STRIDE: 2.0, 1 + 2 * localize.REFINE_SEED_STRIDE: 3.0,
                      2: 4.0, 2 + localize.REFINE_SEED_STRIDE: 5.0, 2 + 2 * localize.REFINE_SEED_STRIDE: np.nan}
-    seeds, priors = [], []
+    seeds, priors, radii = [], [], []
 
-    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None):
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
         seeds.append(seed)
         priors.append(None if prior_pose is None else float(prior_pose[0, 3]))
+        if prior_pose is not None:
+            radii.append((tuple(np.round(prior_radius, 6)), start_at_prior))
         x = 0.0 if prior_pose is None else found_by_seed[seed]
         return pose_at(x), 0.0, int(10 * x) if np.isfinite(x) else 0
 
@@ -113,11 +115,16 @@ def test_refine_searches_keep_the_most_self_consistent_search_of_each_round(monk
     assert float(pose[0, 3]) == 2.0 and inliers == 20
     assert seeds == [0] + sorted(found_by_seed, key=lambda s: (s % localize.REFINE_SEED_STRIDE, s))
     assert priors == [None, 0.0, 0.0, 0.0, 2.0, 2.0, 2.0]
+    # eval.refine_radius, 0.6 times smaller every round; the estimate not a hypothesis by default
+    assert radii == [((2.0, 30.0), False)] * 3 + [((1.2, 18.0), False)] * 3
     with config.unlocked():
         config.eval.refine_searches = 1  # one search per round: round 1 finds x=1 (0.5 < 1.0), round 2 x=4 (2.5)
-    seeds.clear(), priors.clear()
+        config.eval.refine_radius = (0.5, 8.0)
+        config.eval.refine_from_estimate = True
+    seeds.clear(), priors.clear(), radii.clear()
     pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), lambda p: np.array([p[0, 3]]))
     assert float(pose[0, 3]) == 4.0 and seeds == [0, 1, 2]
+    assert radii == [((0.5, 8.0), True), ((0.3, 4.8), True)]
 
 
 def _rotation(rng):
@@ -179,7 +186,7 @@ def test_start_views_start_the_rounds_from_the_most_self_consistent_camera(monke
     searched_from = []
     search_result = {"x": 0.0}
 
-    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None):
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
         if prior_pose is None:
             x = search_result["x"]
             return pose_at(x), 0.0, 1 if np.isfinite(x) else 0
