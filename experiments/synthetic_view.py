@@ -63,8 +63,8 @@ def get_config():
     # 22 of 261 queries at (1 m, 5 deg) over three seeds)
     config.eval.view_prior_scale = 0.5
     # the pose search with three times the minimal samples and a harsher floor on the probability of a point
-    # at a patch it finds unlikely (docs/probes.md, session 11: 48 against 31 of 261 queries at (1 m, 5 deg)
-    # over three benchmark seeds, every seed higher, with the model trained as before)
+    # at a patch it finds unlikely (docs/probes.md, session 11: 55 against 35 of 324 queries at (1 m, 5 deg)
+    # over four benchmark seeds, every seed higher, with the model trained as before)
     config.eval.search_hypotheses = 6000
     config.eval.search_outlier_mass = 1e-6
     return config

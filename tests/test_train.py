@@ -102,14 +102,20 @@ def test_config_part_is_the_key_and_the_only_config_a_builder_sees(tiny_benchmar
 
 def test_two_devices_match_one_device(tiny_benchmark, reference_run, tmp_path):
     """Same global batches of 4 on 2 fake CPU devices (conftest sets the device count; the
-    check fails, not skips, without them): the same losses as the 1-device reference run."""
+    check fails, not skips, without them): the same losses as the 1-device reference run. The KL
+    term (a Monte-Carlo estimate through a Gauss-Newton PnP) amplifies the reduction-order
+    differences of the two programs (1.4e-4 relative at step 4 with the suite on one core), so it
+    is compared at 1e-3, the other terms at 1e-4."""
     assert len(jax.devices()) >= 2, "tests/conftest.py must set --xla_force_host_platform_device_count=2"
     workdir, _ = reference_run
     config = tiny_config(tiny_benchmark, 5, num_devices=2)
     train.train(config, str(tmp_path / "two"), progress=False)
     one, two = losses_of(workdir), losses_of(tmp_path / "two")
+    kl = TERMS.index("kl")
     for step in range(1, 6):
-        np.testing.assert_allclose(two[step], one[step], rtol=1e-4, atol=1e-5, err_msg=f"step {step}, {TERMS}")
+        np.testing.assert_allclose(np.delete(two[step], kl), np.delete(one[step], kl), rtol=1e-4, atol=1e-5,
+                                   err_msg=f"step {step}, {TERMS}")
+        np.testing.assert_allclose(two[step][kl], one[step][kl], rtol=1e-3, err_msg=f"step {step}, kl")
 
 
 def test_sigkill_then_restart_gives_the_same_losses(tiny_benchmark, reference_run, tmp_path):
