@@ -37,10 +37,10 @@ class SearchResult(NamedTuple):
     hypotheses: int  # solved minimal samples
 
 
-def point_classes(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: tuple[int, int], stride: int,
-                  grid_hw: tuple[int, int]) -> np.ndarray:
-    """The class i64[H, N] (0 = not in the image, else 1 + row * Pw + col) of each point f[N, 3] under
-    each pose f[H, 4, 4] (T_cw); pixels at (u, v) belong to patch (v // stride, u // stride)."""
+def _project(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: tuple[int, int], stride: int,
+             grid_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, inside) f64 / f64 / bool [H, N]: each point f[N, 3] projected by each pose f[H, 4, 4] (T_cw);
+    inside = in front of the camera and on the patch grid."""
     poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
     hypotheses = len(poses)  # one GEMM [3 H, 3] x [3, N] (a batched 3 x 3 matmul is slower)
     cam = (poses[:, :3, :3].reshape(-1, 3) @ np.asarray(x3d, np.float64).T).reshape(hypotheses, 3, -1) + poses[:, :3, 3:]
@@ -50,6 +50,14 @@ def point_classes(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: t
     v = K[1, 1] * cam[:, 1] / safe + K[1, 2]
     height, width = image_hw
     inside = (z > 1e-3) & (u >= 0) & (v >= 0) & (u < min(width, grid_hw[1] * stride)) & (v < min(height, grid_hw[0] * stride))
+    return u, v, inside
+
+
+def point_classes(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: tuple[int, int], stride: int,
+                  grid_hw: tuple[int, int]) -> np.ndarray:
+    """The class i64[H, N] (0 = not in the image, else 1 + row * Pw + col) of each point f[N, 3] under
+    each pose f[H, 4, 4] (T_cw); pixels at (u, v) belong to patch (v // stride, u // stride)."""
+    u, v, inside = _project(poses, x3d, K, image_hw, stride, grid_hw)
     col = np.clip(np.floor(u / stride), 0, grid_hw[1] - 1).astype(np.int64)
     row = np.clip(np.floor(v / stride), 0, grid_hw[0] - 1).astype(np.int64)
     return np.where(inside, 1 + row * grid_hw[1] + col, 0)
@@ -61,15 +69,8 @@ def point_patch_weights(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image
     projection and their bilinear weights (positions beyond the outermost centres give their weight to
     the border patch), class 0 with weight 1 for points out of the image: (classes i64[H, N, 4],
     weights f64[H, N, 4])."""
-    poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
-    hypotheses = len(poses)
-    cam = (poses[:, :3, :3].reshape(-1, 3) @ np.asarray(x3d, np.float64).T).reshape(hypotheses, 3, -1) + poses[:, :3, 3:]
-    z = cam[:, 2]
-    safe = np.where(z > 1e-3, z, 1.0)
-    u = K[0, 0] * cam[:, 0] / safe + K[0, 2]
-    v = K[1, 1] * cam[:, 1] / safe + K[1, 2]
-    height, width = image_hw
-    inside = (z > 1e-3) & (u >= 0) & (v >= 0) & (u < min(width, grid_hw[1] * stride)) & (v < min(height, grid_hw[0] * stride))
+    u, v, inside = _project(poses, x3d, K, image_hw, stride, grid_hw)
+    hypotheses = len(u)
     axes = []
     for coordinate, cells in ((u, grid_hw[1]), (v, grid_hw[0])):
         position = (np.where(inside, coordinate, 0.0) - (stride - 1) / 2.0) / stride
