@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from data_prep import common
 from data_prep import prepare_runtime as runtime
-from ep2p_jax.atomic_io import atomic_save_npy, atomic_write_json, atomic_write_text
+from ep2p_jax.atomic_io import atomic_write_json, atomic_write_text
 from data_prep.prepare_runtime import PreparationError
 from ep2p_jax.data import benchmark as benchmark_format  # NumPy/OpenCV only: safe before a fork
 
@@ -315,9 +315,7 @@ def prepare_job(job: SubmapJob, args) -> dict:
     submap, submap_colours = common.make_submap(points, args.num_points, runtime.job_rng(job.label),
                                                 attributes=colours[rows])
     # colours first: the submap file marks the pair complete (runtime.submap_is_complete)
-    atomic_save_npy(benchmark_format.colour_path(job.submap_path), np.clip(np.rint(submap_colours), 0, 255)
-                    .astype(np.uint8))
-    runtime.save_submap(job.submap_path, submap)
+    runtime.save_submap(job.submap_path, submap, Path(benchmark_format.colour_path(job.submap_path)), submap_colours)
     return dict(result, written=True, padded=len(points) < args.num_points)
 
 
@@ -331,17 +329,6 @@ class _JobRunner:
         return prepare_job(job, self.args)
 
 
-def _complete(submap_path: Path, num_points: int) -> bool:
-    colour_file = Path(benchmark_format.colour_path(submap_path))
-    if not (runtime.submap_is_complete(submap_path, num_points) and colour_file.is_file()):
-        return False
-    try:
-        colours = np.load(colour_file, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError, EOFError):
-        return False
-    return colours.dtype == np.uint8 and colours.shape == (num_points, 3)
-
-
 def make_jobs(views: list[View], images_dir: Path, save_path: Path, args) -> list[SubmapJob]:
     jobs = []
     for view in views:
@@ -349,7 +336,8 @@ def make_jobs(views: list[View], images_dir: Path, save_path: Path, args) -> lis
         jobs.append(SubmapJob(
             label=f"{view.area}/{view.name}", view=view, image_source=images_dir / view.name,
             image_target=save_path / view.area / "image" / view.name, submap_path=submap_path,
-            build_submap=args.overwrite or not _complete(submap_path, args.num_points)))
+            build_submap=args.overwrite or not runtime.submap_is_complete(
+                submap_path, args.num_points, Path(benchmark_format.colour_path(submap_path)))))
     return jobs
 
 

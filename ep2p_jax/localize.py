@@ -152,15 +152,15 @@ def epnp_ransac(x2d: np.ndarray, x3d: np.ndarray, valid: np.ndarray, K: np.ndarr
 
 
 _GATHER = jax.jit(gather_retrieved)
-REFINE_RADIUS = (2.0, 30.0)  # the default eval.refine_radius: the first round's poses within this of the estimate (m, deg) ...
-REFINE_SHRINK = 0.6  # ... and every later round's radius this much smaller
+REFINE_SHRINK = 0.6  # eval.refine_rounds: every round's search radius this much smaller than the previous one's
 REFINE_SEED_STRIDE = 100003  # eval.refine_searches: search j of round r is seeded r + 1 + j * this
 
 
 def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.ndarray, log_prob: np.ndarray,
-            K: np.ndarray, k: int, seed: int, prior_pose=None, prior_radius=REFINE_RADIUS, start_at_prior=False):
+            K: np.ndarray, k: int, seed: int, prior_pose=None, prior_radius=None, start_at_prior=False):
     """`pose_search.search_pose` over the retrieved points (anchor frame) with eval.search_* settings:
-    (pose_local f64[4, 4], score, inliers = points whose class under that pose is their most likely one, >= 1)."""
+    (pose_local f64[4, 4], score, inliers = points whose class under that pose is their most likely one, >= 1).
+    prior_radius None = eval.refine_radius (read only with a prior_pose)."""
     log_prob = np.asarray(log_prob, np.float64).reshape(len(points), -1)
     groups = np.repeat(np.arange(k), len(points) // k)
     keep = np.flatnonzero(valid)
@@ -171,7 +171,8 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     hypotheses=int(config.eval.search_hypotheses),
                                     candidates=int(config.eval.search_candidates), groups=groups[keep], seed=seed,
                                     score=str(config.eval.search_score), prior_pose=prior_pose,
-                                    prior_radius=prior_radius, smooth=bool(config.eval.search_smooth),
+                                    prior_radius=tuple(config.eval.refine_radius) if prior_radius is None else prior_radius,
+                                    smooth=bool(config.eval.search_smooth),
                                     outlier_mass=float(config.eval.search_outlier_mass),
                                     start_at_prior=start_at_prior)
     if not np.all(np.isfinite(found.pose)):
