@@ -174,6 +174,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(config.eval.search_candidates) >= 4, "eval.search_candidates", "an integer >= 4 (a minimal sample)")
     need(config.eval.search_score in ("gain", "likelihood"), "eval.search_score", "'gain' or 'likelihood'")
     need(0 < config.eval.search_outlier_mass < 1, "eval.search_outlier_mass", "a probability in (0, 1)")
+    need(int(config.eval.search_refine_top) >= 1, "eval.search_refine_top", "an integer >= 1")
     need(len(config.eval.refine_radius) == 2 and min(config.eval.refine_radius) > 0, "eval.refine_radius",
          "(metres, degrees), both > 0")
     need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
@@ -339,6 +340,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # (pose_search.OUTLIER_MASS: occlusion, clutter, a wrong classification); "gain" floors a point's
     # gain at log(P eps)
     config.eval.search_outlier_mass = 1e-3
+    # eval.pnp=likelihood: the guided rounds and hill climbing start from this many of the best shortlisted
+    # hypotheses lying apart (pose_search.DISTINCT_RADIUS), the best result kept (1 = the best one only)
+    config.eval.search_refine_top = 1
     # eval.refine_rounds: the first round's poses within (metres, degrees) of the estimate, every later
     # round's radius 0.6 times the previous one (localize.REFINE_SHRINK) ...
     config.eval.refine_radius = (2.0, 30.0)

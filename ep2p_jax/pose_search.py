@@ -28,6 +28,7 @@ import numpy as np
 OUTLIER_MASS = 1e-3  # eps: a point's likelihood never falls below this (occlusion, clutter)
 SCORING_POINTS = 1024  # every hypothesis is scored on this many points first ...
 SHORTLIST = 32  # ... and the most likely SHORTLIST on all
+DISTINCT_RADIUS = (0.25, 3.0)  # refine_top: the refined starts lie this far apart (m, deg)
 GUIDED_SIGMAS_PX = (24.0, 16.0, 12.0, 8.0, 8.0, 8.0)
 
 
@@ -160,7 +161,7 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
                 refine: bool = True, outlier_mass: float = OUTLIER_MASS,
                 groups: np.ndarray | None = None, score: str = "likelihood", prior_pose: np.ndarray | None = None,
                 prior_radius: tuple[float, float] = (3.0, 45.0), smooth: bool = False,
-                start_at_prior: bool = False) -> SearchResult:
+                start_at_prior: bool = False, refine_top: int = 1) -> SearchResult:
     """The most likely pose T_cw of a camera K f[3, 3] given the points f[N, 3] and their class
     log-probabilities log_q f[N, 1 + P] (see the module docstring). `candidates`: the points with the
     most probable best patch, from which minimal samples are drawn (weighted by that probability).
@@ -171,7 +172,9 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     (metres, degrees) of it are considered. smooth: the final hill climbing on `smooth_pose_scores`
     (SearchResult.log_likelihood is then that score). start_at_prior: prior_pose itself is one of the
     hypotheses (render and compare: the refinement may start from the current estimate, and a search
-    confined near it always has a candidate)."""
+    confined near it always has a candidate). refine_top: the guided rounds and hill climbing run from the
+    best refine_top shortlisted hypotheses that lie DISTINCT_RADIUS apart (locally optimised RANSAC), and
+    the best result is kept."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
     table = score_table(log_q, score, outlier_mass)
@@ -207,33 +210,51 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     rough = pose_scores(poses, x3d[subset], table[subset], K, image_hw, stride, grid_hw)
     shortlist = poses[np.argsort(-rough)[:SHORTLIST]]
     scores = pose_scores(shortlist, x3d, table, K, image_hw, stride, grid_hw)
-    best = int(np.argmax(scores))
-    pose, best_score = shortlist[best], float(scores[best])
-    if refine:
-        log_patch = log_q[:, 1:]
-        for round_index, sigma in enumerate(GUIDED_SIGMAS_PX):
-            cam = x3d @ pose[:3, :3].T + pose[:3, 3]
-            z = cam[:, 2]
-            uv = np.where(z[:, None] > 1e-3, (cam[:, :2] / np.where(z > 1e-3, z, 1.0)[:, None]) * K[[0, 1], [0, 1]]
-                          + K[:2, 2], 1e6)
-            keep = (z > 1e-3) & (log_q[:, 0] < np.log(0.9))  # not surely out of the image
-            distance2 = ((uv[keep, None, :] - centres[None]) ** 2).sum(-1)
-            # mean shift: each point's patch distribution, windowed around its projection, gives the
-            # mean of the patch centres (sub-patch positions; a mode of q smoothed by sigma at the fixed point)
-            weight = np.exp(log_patch[keep] - distance2 / (2.0 * sigma ** 2)
-                            - np.max(log_patch[keep] - distance2 / (2.0 * sigma ** 2), axis=1, keepdims=True))
-            target = (weight @ centres) / weight.sum(1, keepdims=True)
-            candidate = _robust_solve(x3d[keep], target, K, max(sigma / 2.0, 6.0), seed + round_index)
-            if candidate is None or (prior_pose is not None and not _near(candidate, prior_pose, prior_radius)):
-                continue
-            candidate_score = float(pose_scores(candidate[None], x3d, table, K, image_hw, stride, grid_hw)[0])
-            if candidate_score > best_score:
-                pose, best_score = candidate, candidate_score
-        scorer = smooth_pose_scores if smooth else pose_scores
-        if smooth:
-            best_score = float(scorer(pose[None], x3d, table, K, image_hw, stride, grid_hw)[0])
-        pose, best_score = _local_search(pose, best_score, x3d, table, K, image_hw, stride, grid_hw, rng, scorer)
+    order = np.argsort(-scores, kind="stable")
+    if not refine:
+        return SearchResult(shortlist[order[0]], float(scores[order[0]]), len(poses))
+    # the best of the shortlist, then up to refine_top - 1 others not within DISTINCT_RADIUS of one taken
+    starts = [int(order[0])]
+    for index in order[1:]:
+        if len(starts) >= refine_top:
+            break
+        if not any(_near(shortlist[index], shortlist[taken], DISTINCT_RADIUS) for taken in starts):
+            starts.append(int(index))
+    pose, best_score = None, -np.inf
+    for index in starts:
+        found, found_score = _refine(shortlist[index], float(scores[index]), x3d, log_q, table, centres, K, image_hw,
+                                     stride, grid_hw, rng, seed, prior_pose, prior_radius, smooth)
+        if found_score > best_score:
+            pose, best_score = found, found_score
     return SearchResult(pose, best_score, len(poses))
+
+
+def _refine(pose, best_score, x3d, log_q, table, centres, K, image_hw, stride, grid_hw, rng, seed, prior_pose,
+            prior_radius, smooth):
+    """Rounds of guided matching and re-solving from `pose` (module docstring), then hill climbing: (pose, score)."""
+    log_patch = log_q[:, 1:]
+    for round_index, sigma in enumerate(GUIDED_SIGMAS_PX):
+        cam = x3d @ pose[:3, :3].T + pose[:3, 3]
+        z = cam[:, 2]
+        uv = np.where(z[:, None] > 1e-3, (cam[:, :2] / np.where(z > 1e-3, z, 1.0)[:, None]) * K[[0, 1], [0, 1]]
+                      + K[:2, 2], 1e6)
+        keep = (z > 1e-3) & (log_q[:, 0] < np.log(0.9))  # not surely out of the image
+        distance2 = ((uv[keep, None, :] - centres[None]) ** 2).sum(-1)
+        # mean shift: each point's patch distribution, windowed around its projection, gives the
+        # mean of the patch centres (sub-patch positions; a mode of q smoothed by sigma at the fixed point)
+        weight = np.exp(log_patch[keep] - distance2 / (2.0 * sigma ** 2)
+                        - np.max(log_patch[keep] - distance2 / (2.0 * sigma ** 2), axis=1, keepdims=True))
+        target = (weight @ centres) / weight.sum(1, keepdims=True)
+        candidate = _robust_solve(x3d[keep], target, K, max(sigma / 2.0, 6.0), seed + round_index)
+        if candidate is None or (prior_pose is not None and not _near(candidate, prior_pose, prior_radius)):
+            continue
+        candidate_score = float(pose_scores(candidate[None], x3d, table, K, image_hw, stride, grid_hw)[0])
+        if candidate_score > best_score:
+            pose, best_score = candidate, candidate_score
+    scorer = smooth_pose_scores if smooth else pose_scores
+    if smooth:
+        best_score = float(scorer(pose[None], x3d, table, K, image_hw, stride, grid_hw)[0])
+    return _local_search(pose, best_score, x3d, table, K, image_hw, stride, grid_hw, rng, scorer)
 
 
 def _near(pose: np.ndarray, prior: np.ndarray, radius: tuple[float, float]) -> bool:

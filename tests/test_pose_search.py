@@ -153,3 +153,27 @@ def test_start_at_prior_gives_a_confined_search_the_estimate_to_refine():
     assert found.hypotheses == 1 and found.log_likelihood >= start
     # the hill climbing moves it toward the truth, past the radius the hypotheses were confined to
     assert geometry.pose_errors(found.pose, pose)[1] < 1.5 < geometry.pose_errors(estimate, pose)[1]
+
+
+def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch):
+    world, pose = _scene(2)
+    log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 2)
+    single = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0)
+    starts, results = [], []
+    refine = pose_search._refine
+
+    def recording_refine(start, score, *args):
+        starts.append(start)
+        results.append(refine(start, score, *args))
+        return results[-1]
+
+    monkeypatch.setattr(pose_search, "_refine", recording_refine)
+    several = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0, refine_top=4)
+    assert len(starts) == 4
+    for i in range(4):  # the starts lie DISTINCT_RADIUS apart
+        for j in range(i):
+            assert not pose_search._near(starts[i], starts[j], pose_search.DISTINCT_RADIUS)
+    # the first start is the single search's, refined the same way; the best of the four is returned
+    np.testing.assert_allclose(results[0][1], single.log_likelihood, rtol=1e-12)
+    assert several.log_likelihood == max(score for _, score in results) >= single.log_likelihood
+    np.testing.assert_array_equal(several.pose, max(results, key=lambda r: r[1])[0])
