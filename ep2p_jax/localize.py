@@ -174,7 +174,8 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     prior_radius=tuple(config.eval.refine_radius) if prior_radius is None else prior_radius,
                                     smooth=bool(config.eval.search_smooth),
                                     outlier_mass=float(config.eval.search_outlier_mass),
-                                    start_at_prior=start_at_prior, refine_top=int(config.eval.search_refine_top))
+                                    start_at_prior=start_at_prior, refine_top=int(config.eval.search_refine_top),
+                                    min_spread_px=float(config.eval.search_min_spread_px))
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
     return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)

@@ -28,6 +28,7 @@ import numpy as np
 OUTLIER_MASS = 1e-3  # eps: a point's likelihood never falls below this (occlusion, clutter)
 SCORING_POINTS = 1024  # every hypothesis is scored on this many points first ...
 SHORTLIST = 32  # ... and the most likely SHORTLIST on all
+SPREAD_TRIES = 10  # min_spread_px: redraws of a crowded minimal sample
 DISTINCT_RADIUS = (0.25, 3.0)  # refine_top: the refined starts lie this far apart (m, deg)
 GUIDED_SIGMAS_PX = (24.0, 16.0, 12.0, 8.0, 8.0, 8.0)
 
@@ -161,7 +162,7 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
                 refine: bool = True, outlier_mass: float = OUTLIER_MASS,
                 groups: np.ndarray | None = None, score: str = "likelihood", prior_pose: np.ndarray | None = None,
                 prior_radius: tuple[float, float] = (3.0, 45.0), smooth: bool = False,
-                start_at_prior: bool = False, refine_top: int = 1) -> SearchResult:
+                start_at_prior: bool = False, refine_top: int = 1, min_spread_px: float = 0.0) -> SearchResult:
     """The most likely pose T_cw of a camera K f[3, 3] given the points f[N, 3] and their class
     log-probabilities log_q f[N, 1 + P] (see the module docstring). `candidates`: the points with the
     most probable best patch, from which minimal samples are drawn (weighted by that probability).
@@ -174,7 +175,8 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     hypotheses (render and compare: the refinement may start from the current estimate, and a search
     confined near it always has a candidate). refine_top: the guided rounds and hill climbing run from the
     best refine_top shortlisted hypotheses that lie DISTINCT_RADIUS apart (locally optimised RANSAC), and
-    the best result is kept."""
+    the best result is kept. min_spread_px > 0: a minimal sample whose patch centres lie closer than this
+    (any pair) is drawn again, up to SPREAD_TRIES times (crowded samples give ill-conditioned poses)."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
     table = score_table(log_q, score, outlier_mass)
@@ -195,6 +197,12 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     for index in range(hypotheses if pools else 0):
         pool, weight = pools[index % len(pools)]
         chosen = pool[rng.choice(len(pool), 4, replace=False, p=weight)]
+        for _ in range(SPREAD_TRIES if min_spread_px > 0 else 0):  # redraw samples whose patches crowd together
+            image_points = centres[best_patch[chosen]]
+            gaps = np.linalg.norm(image_points[:, None] - image_points[None], axis=-1)[np.triu_indices(4, 1)]
+            if gaps.min() >= min_spread_px:
+                break
+            chosen = pool[rng.choice(len(pool), 4, replace=False, p=weight)]
         pose = _solve(x3d[chosen], centres[best_patch[chosen]], K, cv2.SOLVEPNP_AP3P)
         if pose is not None:
             poses.append(pose)

@@ -177,3 +177,27 @@ def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch):
     np.testing.assert_allclose(results[0][1], single.log_likelihood, rtol=1e-12)
     assert several.log_likelihood == max(score for _, score in results) >= single.log_likelihood
     np.testing.assert_array_equal(several.pose, max(results, key=lambda r: r[1])[0])
+
+
+def test_min_spread_redraws_crowded_minimal_samples(monkeypatch):
+    world, pose = _scene(3)
+    log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 3)
+    samples = []
+    solve = pose_search._solve
+
+    def recording_solve(x3d, x2d, K_, flags):
+        if flags == cv2.SOLVEPNP_AP3P:
+            samples.append(np.asarray(x2d).copy())
+        return solve(x3d, x2d, K_, flags)
+
+    monkeypatch.setattr(pose_search, "_solve", recording_solve)
+
+    def smallest_gaps(min_spread_px):
+        samples.clear()
+        pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=200, seed=0, refine=False,
+                                min_spread_px=min_spread_px)
+        assert len(samples) == 200
+        return np.array([np.linalg.norm(s[:, None] - s[None], axis=-1)[np.triu_indices(4, 1)].min() for s in samples])
+
+    assert np.mean(smallest_gaps(0.0) < 24.0) > 0.2  # the plain draw often crowds (8 x 8 patches of 16 px)
+    assert np.mean(smallest_gaps(24.0) >= 24.0) > 0.95
