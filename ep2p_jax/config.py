@@ -179,6 +179,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(len(config.eval.refine_radius) == 2 and min(config.eval.refine_radius) > 0, "eval.refine_radius",
          "(metres, degrees), both > 0")
     need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
+    need(float(config.eval.consistency_prior_scale) >= 0, "eval.consistency_prior_scale", "a factor >= 0 (1 = off)")
+    need(config.eval.consistency_prior_scale == 1.0 or config.model.point.view_prior, "eval.consistency_prior_scale",
+         "1.0 for a model without model.point.view_prior")
     need(int(config.eval.refine_searches) >= 1, "eval.refine_searches", "an integer >= 1")
     need(int(config.eval.start_views) >= 0, "eval.start_views", "an integer >= 0 (0 = off)")
     need(config.eval.view_prior_scale >= 0, "eval.view_prior_scale", ">= 0 (1 = the prior as trained)")
@@ -354,6 +357,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # start_at_prior): the round may refine it locally, and a tight radius always has a candidate
     config.eval.refine_from_estimate = False
     config.eval.refine_rounds = 0  # eval.pnp=likelihood: render-and-compare rounds (localize.likelihood_pose)
+    # eval.refine_rounds: a pose's self-consistency (which round's pose is kept) read from its classification
+    # with the view prior at this factor of eval.view_prior_scale's strength (0 = by content alone; a second
+    # classification per pose); 1 = from the classification the next round searches
+    config.eval.consistency_prior_scale = 1.0
     config.eval.refine_searches = 1  # eval.refine_rounds: pose searches per round, the most self-consistent kept
     # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and
     # this many database cameras near the retrieved ones (localize.start_view_poses); 0 = the search's pose

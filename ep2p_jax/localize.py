@@ -223,7 +223,8 @@ def _agreement(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.n
 
 
 def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: database_lib.DatabaseArrays,
-                    K: np.ndarray, reclassify: Callable | None = None) -> tuple[np.ndarray, int]:
+                    K: np.ndarray, reclassify: Callable | None = None,
+                    consistency_reclassify: Callable | None = None) -> tuple[np.ndarray, int]:
     """eval.pnp=likelihood on the host: `pose_search.search_pose` over the retrieved submaps' points
     (minimal samples within each submap, the score over all of them), then eval.refine_rounds rounds of
     render and compare: `reclassify(pose_local)` -> class log-probabilities of the retrieved points with
@@ -232,6 +233,8 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     self-consistent replaces the estimate when it scores higher than the estimate does.
     With eval.start_views = n > 0 the rounds start from the most self-consistent of the search's pose
     and n database cameras (`start_view_poses`), each scored under its own reclassification.
+    consistency_reclassify (eval.consistency_prior_scale): the self-consistency of a pose is read from this
+    classification from it instead of `reclassify`'s (the view prior at another strength).
     Returns (pose_local f64[4, 4] in the anchor frame, inliers: see `_search`)."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(out.retrieved)))
     k = len(out.retrieved)
@@ -239,14 +242,20 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     rounds, views = int(config.eval.refine_rounds), int(config.eval.start_views)
     if reclassify is None or (rounds == 0 and views == 0):
         return pose, inliers
+
+    def consistency(candidate, candidate_log_prob):
+        if consistency_reclassify is not None:
+            candidate_log_prob = consistency_reclassify(candidate)
+        return _self_score(config, candidate, points, valid, candidate_log_prob, K)
+
     current, log_prob = -np.inf, None  # the estimate's self-consistency and its classification
     if np.all(np.isfinite(pose)):
         log_prob = reclassify(pose)  # the classification from the current estimate, carried over rounds
-        current = _self_score(config, pose, points, valid, log_prob, K)
+        current = consistency(pose, log_prob)
     if views > 0 and db.view_pose is not None:
         for camera in start_view_poses(db, out.retrieved, views):
             camera_log_prob = reclassify(camera)
-            score = _self_score(config, camera, points, valid, camera_log_prob, K)
+            score = consistency(camera, camera_log_prob)
             if score > current:
                 current, pose, log_prob = score, camera, camera_log_prob
                 inliers = _agreement(config, camera, points, valid, camera_log_prob, K)
@@ -263,7 +272,7 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
             if not np.all(np.isfinite(found)):
                 continue
             found_log_prob = reclassify(found)
-            score = _self_score(config, found, points, valid, found_log_prob, K)
+            score = consistency(found, found_log_prob)
             if best is None or score > best[0]:
                 best = (score, found, found_inliers, found_log_prob)
         if best is not None and best[0] > current:
@@ -463,6 +472,10 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
     if solver not in SOLVERS:
         raise ValueError(f"eval.pnp must be one of {SOLVERS}, got {solver!r}")
     core = _core(config, solver)
+    # eval.consistency_prior_scale: the rounds' self-consistency from a classification with the view prior
+    # at this factor of the (already tempered) params' strength; 1 = the rounds' own classification
+    factor = float(config.eval.consistency_prior_scale)
+    consistency_params = None if factor == 1.0 or solver != "likelihood" else temper_view_prior(params, factor)
 
     def localize(query: Query, db: database_lib.DatabaseArrays) -> LocalizeOutput:
         _check_inputs(config, query, db)
@@ -471,14 +484,18 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
             return out
         out = jax.device_get(out)
         if solver == "likelihood":
-            reclassify = None
+            reclassify = consistency_reclassify = None
             if int(config.eval.refine_rounds) > 0 or int(config.eval.start_views) > 0:
                 refine_fn = _reclassifier(config)
                 pixels, K32 = jnp.asarray(query.pixels, jnp.float32), jnp.asarray(query.K, jnp.float32)
                 retrieved = jnp.asarray(out.retrieved)
                 reclassify = lambda pose: np.asarray(refine_fn(params, pixels, db, retrieved,  # noqa: E731
                                                                jnp.asarray(pose, jnp.float32), K32))
-            pose_local, inliers = likelihood_pose(config, out, db, np.asarray(query.K), reclassify)
+                if consistency_params is not None:
+                    consistency_reclassify = lambda pose: np.asarray(refine_fn(  # noqa: E731
+                        consistency_params, pixels, db, retrieved, jnp.asarray(pose, jnp.float32), K32))
+            pose_local, inliers = likelihood_pose(config, out, db, np.asarray(query.K), reclassify,
+                                                  consistency_reclassify)
         else:
             pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
                                               float(config.eval.ransac_threshold_px))

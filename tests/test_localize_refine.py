@@ -244,3 +244,35 @@ def test_temper_view_prior_scales_only_the_learned_prior_strength():
     after = traverse_util.flatten_dict(jax.device_get(localize.temper_view_prior(real, 0.0)))
     changed = [path for path in before if not np.array_equal(before[path], after[path])]
     assert [path[-1] for path in changed] == [localize.VIEW_PRIOR_PARAM] and float(after[changed[0]]) == 0.0
+
+
+def test_consistency_reclassify_scores_the_rounds_while_the_search_reads_the_rounds_classification(monkeypatch):
+    """eval.consistency_prior_scale: a pose's self-consistency comes from the second classification
+    (here tagged +100), the next round's search still reads the first one."""
+    config = _tiny_with_eval(refine_rounds=1, refine_searches=2)
+    found_by_seed = {1: 1.0, 1 + localize.REFINE_SEED_STRIDE: 2.0}
+    searched_with = []
+
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
+        searched_with.append(float(np.ravel(log_prob)[0]))
+        return _pose_at(0.0 if prior_pose is None else found_by_seed[seed]), 0.0, 1
+
+    # the rounds' own classification prefers x=2; the consistency classification prefers x=1, and x=0 least
+    own_scores, consistency_scores = {0.0: 0.0, 1.0: 1.0, 2.0: 5.0}, {0.0: 0.0, 1.0: 4.0, 2.0: 3.0}
+
+    def self_score(config, pose, points, valid, log_prob, K):
+        tag, x = float(log_prob[0]), float(pose[0, 3])
+        return consistency_scores[x] if tag >= 100 else own_scores[x]
+
+    monkeypatch.setattr(localize, "_GATHER", lambda db, retrieved: (np.zeros((4, 3)), np.ones(4, bool), None))
+    monkeypatch.setattr(localize, "_search", search)
+    monkeypatch.setattr(localize, "_self_score", self_score)
+    out = localize.LocalizeOutput(*([None] * len(localize.LocalizeOutput._fields)))._replace(
+        retrieved=np.array([0]), class_log_prob=np.zeros((1, 4, 2)))
+    reclassify = lambda p: np.array([p[0, 3]])  # noqa: E731
+    pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
+    assert float(pose[0, 3]) == 2.0
+    searched_with.clear()
+    pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), reclassify, lambda p: np.array([p[0, 3] + 100]))
+    assert float(pose[0, 3]) == 1.0
+    assert searched_with == [0.0, 0.0, 0.0]  # the first search's (class_log_prob) then the estimate's x=0
