@@ -119,7 +119,8 @@ def pose_scores(poses: np.ndarray, x3d: np.ndarray, table: np.ndarray, K: np.nda
                 stride: int, grid_hw: tuple[int, int]) -> np.ndarray:
     """sum_i table[i, c_i(T)] for each pose f[H, 4, 4]: f64[H] (table from `score_table`)."""
     classes = point_classes(poses, x3d, K, image_hw, stride, grid_hw)
-    return np.take_along_axis(table[None], classes[..., None], axis=2)[..., 0].sum(axis=1)
+    flat = classes + np.arange(len(table))[None] * table.shape[1]  # table[i, classes[h, i]] as one gather
+    return table.reshape(-1)[flat].sum(axis=1)
 
 
 def log_likelihood(poses: np.ndarray, x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
@@ -247,11 +248,12 @@ def _refine(pose, best_score, x3d, log_q, table, centres, K, image_hw, stride, g
         uv = np.where(z[:, None] > 1e-3, (cam[:, :2] / np.where(z > 1e-3, z, 1.0)[:, None]) * K[[0, 1], [0, 1]]
                       + K[:2, 2], 1e6)
         keep = (z > 1e-3) & (log_q[:, 0] < np.log(0.9))  # not surely out of the image
-        distance2 = ((uv[keep, None, :] - centres[None]) ** 2).sum(-1)
+        kept_uv = uv[keep]
+        distance2 = (kept_uv[:, :1] - centres[:, 0]) ** 2 + (kept_uv[:, 1:] - centres[:, 1]) ** 2
         # mean shift: each point's patch distribution, windowed around its projection, gives the
         # mean of the patch centres (sub-patch positions; a mode of q smoothed by sigma at the fixed point)
-        weight = np.exp(log_patch[keep] - distance2 / (2.0 * sigma ** 2)
-                        - np.max(log_patch[keep] - distance2 / (2.0 * sigma ** 2), axis=1, keepdims=True))
+        logits = log_patch[keep] - distance2 / (2.0 * sigma ** 2)
+        weight = np.exp(logits - np.max(logits, axis=1, keepdims=True))
         target = (weight @ centres) / weight.sum(1, keepdims=True)
         candidate = _robust_solve(x3d[keep], target, K, max(sigma / 2.0, 6.0), seed + round_index)
         if candidate is None or (prior_pose is not None and not _near(candidate, prior_pose, prior_radius)):
