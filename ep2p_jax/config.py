@@ -180,6 +180,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "(metres, degrees), both > 0")
     need(int(config.eval.refine_rounds) >= 0, "eval.refine_rounds", "an integer >= 0")
     need(float(config.eval.consistency_prior_scale) >= 0, "eval.consistency_prior_scale", "a factor >= 0 (1 = off)")
+    need(float(config.eval.refine_extrapolate) > 0, "eval.refine_extrapolate", "a factor > 0 (1 = off)")
     need(config.eval.consistency_prior_scale == 1.0 or config.model.point.view_prior, "eval.consistency_prior_scale",
          "1.0 for a model without model.point.view_prior")
     need(int(config.eval.refine_searches) >= 1, "eval.refine_searches", "an integer >= 1")
@@ -361,6 +362,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # with the view prior at this factor of eval.view_prior_scale's strength (0 = by content alone; a second
     # classification per pose); 1 = from the classification the next round searches
     config.eval.consistency_prior_scale = 1.0
+    # eval.refine_rounds: != 1 = each round's search result s from the estimate e is joined by the camera
+    # this fraction of the way from e to s (> 1: beyond s; the classification from e leans toward e), the
+    # more self-consistent kept (localize.extrapolate_pose; one more classification per search)
+    config.eval.refine_extrapolate = 1.0
     config.eval.refine_searches = 1  # eval.refine_rounds: pose searches per round, the most self-consistent kept
     # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and
     # this many database cameras near the retrieved ones (localize.start_view_poses); 0 = the search's pose

@@ -74,7 +74,7 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("loss.patch_targets=gaussian", "loss.patch_targets"),
     ("eval.search_outlier_mass=0.0", "eval.search_outlier_mass"),
     ("eval.consistency_prior_scale=0.0", "eval.consistency_prior_scale"),  # the tiny model has no view prior
-    ("eval.search_refine_top=0", "eval.search_refine_top"), ("eval.search_min_spread_px=-1.0", "eval.search_min_spread_px"),
+    ("eval.refine_extrapolate=0.0", "eval.refine_extrapolate"), ("eval.search_refine_top=0", "eval.search_refine_top"), ("eval.search_min_spread_px=-1.0", "eval.search_min_spread_px"),
     ("eval.refine_radius=(0.0, 10.0)", "eval.refine_radius"),
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ep2p_jax import database, localize
+from ep2p_jax import database, geometry, localize
 from ep2p_jax.models import configs
 from ep2p_jax.models.ep2p import EP2PLoc
 
@@ -276,3 +276,43 @@ def test_consistency_reclassify_scores_the_rounds_while_the_search_reads_the_rou
     pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), reclassify, lambda p: np.array([p[0, 3] + 100]))
     assert float(pose[0, 3]) == 1.0
     assert searched_with == [0.0, 0.0, 0.0]  # the first search's (class_log_prob) then the estimate's x=0
+
+
+def test_extrapolate_pose_follows_the_geodesic_blend_beyond_its_end():
+    rng = np.random.default_rng(4)
+    start, end = np.eye(4), np.eye(4)
+    start[:3, :3], end[:3, :3] = _rotation(rng), _rotation(rng)
+    start[:3, 3], end[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+    for factor in (0.0, 0.5, 1.0, 1.4):
+        want = np.asarray(jax.device_get(geometry.blend_poses(jnp.asarray(start, jnp.float32), jnp.asarray(end, jnp.float32),
+                                                              jnp.float32(factor))), np.float64)
+        np.testing.assert_allclose(localize.extrapolate_pose(start, end, factor), want, atol=2e-5)
+    np.testing.assert_allclose(localize.extrapolate_pose(start, end, 1.0), end, atol=1e-12)
+
+
+def test_refine_extrapolate_adds_the_camera_beyond_each_search_result(monkeypatch):
+    """eval.refine_extrapolate = f: a round's search result s from the estimate e is joined by the camera
+    f of the way from e to s; the more self-consistent of the two is the round's candidate."""
+    config = _tiny_with_eval(refine_rounds=1, refine_searches=1)
+    scores = {0.0: 0.0, 1.0: 1.0, 2.0: 5.0}
+    reclassified = []
+
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
+        return _pose_at(0.0 if prior_pose is None else 1.0), 0.0, 1
+
+    def reclassify(pose):
+        reclassified.append(round(float(pose[0, 3]), 9))
+        return np.array([pose[0, 3]])
+
+    monkeypatch.setattr(localize, "_GATHER", lambda db, retrieved: (np.zeros((4, 3)), np.ones(4, bool), None))
+    monkeypatch.setattr(localize, "_search", search)
+    monkeypatch.setattr(localize, "_self_score", lambda config, pose, *rest: scores[round(float(pose[0, 3]), 9)])
+    out = localize.LocalizeOutput(*([None] * len(localize.LocalizeOutput._fields)))._replace(
+        retrieved=np.array([0]), class_log_prob=np.zeros((1, 4, 2)))
+    pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
+    assert float(pose[0, 3]) == 1.0 and reclassified == [0.0, 1.0]
+    with config.unlocked():
+        config.eval.refine_extrapolate = 2.0  # from x=0 past x=1: x=2 (T_cw translation -centre, R = I)
+    reclassified.clear()
+    pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
+    assert abs(float(pose[0, 3]) - 2.0) < 1e-9 and reclassified == [0.0, 1.0, 2.0]
