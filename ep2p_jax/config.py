@@ -364,7 +364,7 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.consistency_prior_scale = 1.0
     # eval.refine_rounds: != 1 = each round's search result s from the estimate e is joined by the camera
     # this fraction of the way from e to s (> 1: beyond s; the classification from e leans toward e), the
-    # more self-consistent kept (localize.extrapolate_pose; one more classification per search)
+    # more self-consistent kept (geometry.blend_poses_f64; one more classification per search)
     config.eval.refine_extrapolate = 1.0
     config.eval.refine_searches = 1  # eval.refine_rounds: pose searches per round, the most self-consistent kept
     # eval.pnp=likelihood: > 0 = the rounds start from the most self-consistent of the search's pose and

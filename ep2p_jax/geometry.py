@@ -6,6 +6,7 @@ axes, pixels (u, v) = K [x/z, y/z, 1]; depth is camera z.
 
 from __future__ import annotations
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -191,6 +192,19 @@ def pose_in_frame_f64(pose_cw: np.ndarray, origin: np.ndarray) -> np.ndarray:
     their precision): f64[4, 4]. The inverse, back to the original frame, is origin -> -origin."""
     pose = np.array(pose_cw, np.float64)
     pose[:3, 3] += pose[:3, :3] @ np.asarray(origin, np.float64)
+    return pose
+
+
+def blend_poses_f64(pose_a: np.ndarray, pose_b: np.ndarray, t: float) -> np.ndarray:
+    """`blend_poses` on the host in float64, t > 1 extrapolating beyond pose_b (eval.refine_extrapolate):
+    f64[4, 4]."""
+    pose_a, pose_b = np.asarray(pose_a, np.float64), np.asarray(pose_b, np.float64)
+    rot_a = pose_a[:3, :3]
+    rot_wc = rot_a.T @ cv2.Rodrigues(t * cv2.Rodrigues(rot_a @ pose_b[:3, :3].T)[0])[0]
+    centre = (1.0 - t) * (-rot_a.T @ pose_a[:3, 3]) + t * (-pose_b[:3, :3].T @ pose_b[:3, 3])
+    pose = np.eye(4)
+    pose[:3, :3] = rot_wc.T
+    pose[:3, 3] = -rot_wc.T @ centre
     return pose
 
 

@@ -272,31 +272,18 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
                                               start_at_prior=bool(config.eval.refine_from_estimate))
             if not np.all(np.isfinite(found)):
                 continue
-            candidates = [found]
+            candidates = [(found, found_inliers)]
             if extrapolate != 1.0:  # the classification from `pose` leans toward it: step past the search's pose
-                candidates.append(extrapolate_pose(pose, found, extrapolate))
-            for candidate in candidates:
+                beyond = geometry.blend_poses_f64(pose, found, extrapolate)
+                candidates.append((beyond, _agreement(config, beyond, points, valid, log_prob, K)))
+            for candidate, candidate_inliers in candidates:
                 candidate_log_prob = reclassify(candidate)
                 score = consistency(candidate, candidate_log_prob)
                 if best is None or score > best[0]:
-                    best = (score, candidate, found_inliers, candidate_log_prob)
+                    best = (score, candidate, candidate_inliers, candidate_log_prob)
         if best is not None and best[0] > current:
             current, pose, inliers, log_prob = best
     return pose, inliers
-
-
-def extrapolate_pose(start: np.ndarray, end: np.ndarray, factor: float) -> np.ndarray:
-    """The camera `factor` of the way from T_cw start f64[4, 4] to end (> 1: beyond end): its centre on
-    their line, its orientation on their geodesic (`geometry.blend_poses` in float64 on the host)."""
-    start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
-    relative = cv2.Rodrigues(start[:3, :3] @ end[:3, :3].T)[0]
-    rot_wc = start[:3, :3].T @ cv2.Rodrigues(factor * relative)[0]
-    centre_start, centre_end = -start[:3, :3].T @ start[:3, 3], -end[:3, :3].T @ end[:3, 3]
-    centre = (1.0 - factor) * centre_start + factor * centre_end
-    pose = np.eye(4)
-    pose[:3, :3] = rot_wc.T
-    pose[:3, 3] = -rot_wc.T @ centre
-    return pose
 
 
 def make_reclassify(model: EP2PLoc) -> Callable:

@@ -278,7 +278,7 @@ def test_consistency_reclassify_scores_the_rounds_while_the_search_reads_the_rou
     assert searched_with == [0.0, 0.0, 0.0]  # the first search's (class_log_prob) then the estimate's x=0
 
 
-def test_extrapolate_pose_follows_the_geodesic_blend_beyond_its_end():
+def test_blend_poses_f64_follows_the_geodesic_blend_beyond_its_end():
     rng = np.random.default_rng(4)
     start, end = np.eye(4), np.eye(4)
     start[:3, :3], end[:3, :3] = _rotation(rng), _rotation(rng)
@@ -286,8 +286,8 @@ def test_extrapolate_pose_follows_the_geodesic_blend_beyond_its_end():
     for factor in (0.0, 0.5, 1.0, 1.4):
         want = np.asarray(jax.device_get(geometry.blend_poses(jnp.asarray(start, jnp.float32), jnp.asarray(end, jnp.float32),
                                                               jnp.float32(factor))), np.float64)
-        np.testing.assert_allclose(localize.extrapolate_pose(start, end, factor), want, atol=2e-5)
-    np.testing.assert_allclose(localize.extrapolate_pose(start, end, 1.0), end, atol=1e-12)
+        np.testing.assert_allclose(geometry.blend_poses_f64(start, end, factor), want, atol=2e-5)
+    np.testing.assert_allclose(geometry.blend_poses_f64(start, end, 1.0), end, atol=1e-12)
 
 
 def test_refine_extrapolate_adds_the_camera_beyond_each_search_result(monkeypatch):
@@ -307,12 +307,14 @@ def test_refine_extrapolate_adds_the_camera_beyond_each_search_result(monkeypatc
     monkeypatch.setattr(localize, "_GATHER", lambda db, retrieved: (np.zeros((4, 3)), np.ones(4, bool), None))
     monkeypatch.setattr(localize, "_search", search)
     monkeypatch.setattr(localize, "_self_score", lambda config, pose, *rest: scores[round(float(pose[0, 3]), 9)])
+    # the extrapolated camera's inliers are its own agreement with the round's classification
+    monkeypatch.setattr(localize, "_agreement", lambda config, pose, *rest: 7 if abs(pose[0, 3] - 2.0) < 1e-9 else 0)
     out = localize.LocalizeOutput(*([None] * len(localize.LocalizeOutput._fields)))._replace(
         retrieved=np.array([0]), class_log_prob=np.zeros((1, 4, 2)))
-    pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
-    assert float(pose[0, 3]) == 1.0 and reclassified == [0.0, 1.0]
+    pose, inliers = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
+    assert float(pose[0, 3]) == 1.0 and inliers == 1 and reclassified == [0.0, 1.0]
     with config.unlocked():
         config.eval.refine_extrapolate = 2.0  # from x=0 past x=1: x=2 (T_cw translation -centre, R = I)
     reclassified.clear()
-    pose, _ = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
-    assert abs(float(pose[0, 3]) - 2.0) < 1e-9 and reclassified == [0.0, 1.0, 2.0]
+    pose, inliers = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
+    assert abs(float(pose[0, 3]) - 2.0) < 1e-9 and inliers == 7 and reclassified == [0.0, 1.0, 2.0]
