@@ -150,6 +150,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(loss.visibility_weight >= 0, "loss.visibility_weight", ">= 0")
     need(loss.patch_targets in losses.PATCH_TARGETS, "loss.patch_targets", f"one of {losses.PATCH_TARGETS}")
     need(0.0 <= loss.render_pose_blend <= 1.0, "loss.render_pose_blend", "in [0, 1]")
+    need(-1.0 <= loss.render_pose_blend_least <= loss.render_pose_blend
+         and (loss.render_pose_blend_least == 0 or loss.render_pose_blend > 0), "loss.render_pose_blend_least",
+         "in [-1, loss.render_pose_blend], and 0 while loss.render_pose_blend is 0 (no blend to widen)")
     need(loss.render_pose_jitter_m >= 0, "loss.render_pose_jitter_m", ">= 0 metres")
     need(0 <= loss.render_pose_jitter_deg <= 180, "loss.render_pose_jitter_deg", "degrees in [0, 180]")
     need(0 <= loss.view_prior_dropout < 1, "loss.view_prior_dropout", "a probability in [0, 1)")
@@ -308,6 +311,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # > 0: each training item's point encoder sees its submap from a camera moved t ~ U(0, this) of the
     # way from the submap's own to the query's true pose (losses.blended_view_pose); 0 = the paper's setting
     config.loss.render_pose_blend = 0.0
+    # with render_pose_blend > 0: t ~ U(this, render_pose_blend) instead of U(0, ...); < 0 = some training
+    # cameras lie beyond the submap's own, away from the truth (farther than any database camera is), so
+    # that the classification from a far camera is a trained case rather than the edge of one
+    config.loss.render_pose_blend_least = 0.0
     # with render_pose_blend > 0: that camera then moved by up to this many metres and turned by up to
     # this many degrees in random directions (losses.jitter_pose), as a pose estimate's error is
     config.loss.render_pose_jitter_m = 0.0

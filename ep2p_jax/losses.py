@@ -348,13 +348,14 @@ def view_prior_factors(item_rngs: jax.Array, dropout: float) -> jax.Array:
 
 
 def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, *, most: float,
-                      jitter_m: float = 0.0, jitter_deg: float = 0.0) -> jax.Array:
+                      jitter_m: float = 0.0, jitter_deg: float = 0.0, least: float = 0.0) -> jax.Array:
     """The camera the point encoder renders and projects from (loss.render_pose_blend): the submap's
-    own camera moved a fraction t ~ U(0, most) of the way to the query's true one (geometry.blend_poses),
-    then (loss.render_pose_jitter_m / _deg) its centre moved by up to jitter_m and its orientation
+    own camera moved a fraction t ~ U(least, most) of the way to the query's true one (geometry.blend_poses;
+    least < 0, loss.render_pose_blend_least: sometimes beyond the own camera, away from the truth), then (loss.render_pose_jitter_m / _deg) its centre moved by up to jitter_m and its orientation
     turned by up to jitter_deg, uniform magnitudes in random directions. At test time the same
     encoder is given the current pose estimate (pose refinement), whose error has any direction."""
-    t = most * jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), view_pose.dtype)
+    t = jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), view_pose.dtype)
+    t = most * t if least == 0 else least + (most - least) * t  # least 0 keeps the draw's bits as they were
     pose = geometry.blend_poses(view_pose, pose_gt, t)
     if jitter_m <= 0 and jitter_deg <= 0:
         return pose
@@ -404,7 +405,8 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     if config.loss.render_pose_blend > 0:  # render-and-compare training: the view camera nearer the query
         view_pose = jax.vmap(functools.partial(
             blended_view_pose, most=float(config.loss.render_pose_blend),
-            jitter_m=float(config.loss.render_pose_jitter_m), jitter_deg=float(config.loss.render_pose_jitter_deg)))(
+            jitter_m=float(config.loss.render_pose_jitter_m), jitter_deg=float(config.loss.render_pose_jitter_deg),
+            least=float(config.loss.render_pose_blend_least)))(
             positives.view_pose, positives.pose_gt, item_rngs)
     # None (no dropout) leaves the encoder's program as it was without the key
     prior_factor = view_prior_factors(item_rngs, float(config.loss.view_prior_dropout)) \

@@ -326,6 +326,38 @@ def test_render_pose_jitter_moves_and_turns_within_its_bounds_in_every_direction
                                atol=1e-6)
 
 
+def test_render_pose_blend_least_draws_cameras_beyond_the_own_one_on_the_same_line():
+    """loss.render_pose_blend_least < 0: the blended centres lie on the line through the own and true
+    cameras at fractions uniform over [least, most] (checked against the projection of each centre on
+    that line, in float64), orientations on the same geodesic (the centre's fraction gives the
+    rotation's), and least 0 draws exactly the fractions of the plain blend (the same bits)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    with jax.enable_x64(True):
+        own, truth = np.eye(4), np.eye(4)
+        own[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        own[:3, 3], truth[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+        keys = jax.random.split(jax.random.PRNGKey(1), 4000)
+        def draw(least, most):
+            return np.asarray(jax.jit(jax.vmap(lambda key: losses.blended_view_pose(
+                jnp.asarray(own), jnp.asarray(truth), key, most=most, least=least)))(keys))
+        beyond, plain, zero = draw(-0.5, 1.0), draw(0.0, 1.0), draw(0.0, 0.6)
+    centre = lambda p: (-np.swapaxes(p[:, :3, :3], 1, 2) @ p[:, :3, 3:4])[..., 0]  # noqa: E731
+    start, segment = centre(own[None])[0], centre(truth[None])[0] - centre(own[None])[0]
+    fractions = (centre(beyond) - start) @ segment / (segment @ segment)
+    np.testing.assert_allclose(centre(beyond) - start, fractions[:, None] * segment[None], atol=1e-9)
+    assert -0.5 - 1e-12 <= fractions.min() < -0.45 and 0.95 < fractions.max() <= 1.0 + 1e-12
+    assert abs((fractions < 0).mean() - 1 / 3) < 4 * np.sqrt(2 / 9 / 4000)  # P(t < 0) = 0.5 / 1.5
+    relative = Rotation.from_matrix(own[:3, :3] @ truth[:3, :3].T).as_rotvec()  # own -> truth, camera->world side
+    for pose, t in zip(beyond[:50], fractions[:50]):
+        expected = own[:3, :3].T @ Rotation.from_rotvec(t * relative).as_matrix()
+        np.testing.assert_allclose(pose[:3, :3].T, expected, atol=1e-9)
+    plain_fractions = (centre(plain) - start) @ segment / (segment @ segment)
+    zero_fractions = (centre(zero) - start) @ segment / (segment @ segment)
+    np.testing.assert_allclose(zero_fractions, 0.6 * plain_fractions, atol=1e-9)
+
+
 def test_view_prior_dropout_drops_each_item_with_its_probability_from_its_own_key():
     """losses.view_prior_factors: 0 / 1 per item, P(0) = the dropout (binomial bound over 4,000 keys), the
     same key giving the same draw whatever the batch around it, and dropout 0 keeping every prior."""
