@@ -178,6 +178,10 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(config.eval.search_score in ("gain", "likelihood"), "eval.search_score", "'gain' or 'likelihood'")
     need(0 < config.eval.search_outlier_mass < 1, "eval.search_outlier_mass", "a probability in (0, 1)")
     need(int(config.eval.search_refine_top) >= 1, "eval.search_refine_top", "an integer >= 1")
+    need(int(config.eval.search_shortlist) >= int(config.eval.search_refine_top), "eval.search_shortlist",
+         "an integer >= eval.search_refine_top (the starts are chosen among the shortlist)")
+    need(len(config.eval.search_distinct_radius) == 2 and min(config.eval.search_distinct_radius) >= 0,
+         "eval.search_distinct_radius", "(metres, degrees), both >= 0")
     need(float(config.eval.search_min_spread_px) >= 0, "eval.search_min_spread_px", "pixels >= 0 (0 = off)")
     need(len(config.eval.refine_radius) == 2 and min(config.eval.refine_radius) > 0, "eval.refine_radius",
          "(metres, degrees), both > 0")
@@ -355,6 +359,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # eval.pnp=likelihood: the guided rounds and hill climbing start from this many of the best shortlisted
     # hypotheses lying apart (pose_search.DISTINCT_RADIUS), the best result kept (1 = the best one only)
     config.eval.search_refine_top = 1
+    # eval.pnp=likelihood: the hypotheses scored on all points (the rest on pose_search.SCORING_POINTS of them),
+    # among which the refined starts are chosen, and how far apart those starts lie (metres, degrees)
+    config.eval.search_shortlist = 32
+    config.eval.search_distinct_radius = (0.25, 3.0)
     # eval.pnp=likelihood: a minimal sample whose patch centres lie closer than this many pixels (any pair) is
     # drawn again (pose_search.SPREAD_TRIES times at most); 0 = off
     config.eval.search_min_spread_px = 0.0

@@ -175,7 +175,9 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     smooth=bool(config.eval.search_smooth),
                                     outlier_mass=float(config.eval.search_outlier_mass),
                                     start_at_prior=start_at_prior, refine_top=int(config.eval.search_refine_top),
-                                    min_spread_px=float(config.eval.search_min_spread_px))
+                                    min_spread_px=float(config.eval.search_min_spread_px),
+                                    shortlist=int(config.eval.search_shortlist),
+                                    distinct_radius=tuple(float(r) for r in config.eval.search_distinct_radius))
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
     return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)

@@ -27,9 +27,9 @@ import numpy as np
 
 OUTLIER_MASS = 1e-3  # eps: a point's likelihood never falls below this (occlusion, clutter)
 SCORING_POINTS = 1024  # every hypothesis is scored on this many points first ...
-SHORTLIST = 32  # ... and the most likely SHORTLIST on all
+SHORTLIST = 32  # ... and the most likely SHORTLIST on all (search_pose's `shortlist`)
 SPREAD_TRIES = 10  # min_spread_px: redraws of a crowded minimal sample
-DISTINCT_RADIUS = (0.25, 3.0)  # refine_top: the refined starts lie this far apart (m, deg)
+DISTINCT_RADIUS = (0.25, 3.0)  # refine_top: the refined starts lie this far apart (m, deg; `distinct_radius`)
 GUIDED_SIGMAS_PX = (24.0, 16.0, 12.0, 8.0, 8.0, 8.0)
 
 
@@ -163,7 +163,8 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
                 refine: bool = True, outlier_mass: float = OUTLIER_MASS,
                 groups: np.ndarray | None = None, score: str = "likelihood", prior_pose: np.ndarray | None = None,
                 prior_radius: tuple[float, float] = (3.0, 45.0), smooth: bool = False,
-                start_at_prior: bool = False, refine_top: int = 1, min_spread_px: float = 0.0) -> SearchResult:
+                start_at_prior: bool = False, refine_top: int = 1, min_spread_px: float = 0.0,
+                shortlist: int = SHORTLIST, distinct_radius: tuple[float, float] = DISTINCT_RADIUS) -> SearchResult:
     """The most likely pose T_cw of a camera K f[3, 3] given the points f[N, 3] and their class
     log-probabilities log_q f[N, 1 + P] (see the module docstring). `candidates`: the points with the
     most probable best patch, from which minimal samples are drawn (weighted by that probability).
@@ -175,8 +176,8 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     (SearchResult.log_likelihood is then that score). start_at_prior: prior_pose itself is one of the
     hypotheses (render and compare: the refinement may start from the current estimate, and a search
     confined near it always has a candidate). refine_top: the guided rounds and hill climbing run from the
-    best refine_top shortlisted hypotheses that lie DISTINCT_RADIUS apart (locally optimised RANSAC), and
-    the best result is kept. min_spread_px > 0: a minimal sample whose patch centres lie closer than this
+    best refine_top of the `shortlist` best hypotheses that lie distinct_radius (m, deg) apart (locally
+    optimised RANSAC), and the best result is kept. min_spread_px > 0: a minimal sample whose patch centres lie closer than this
     (any pair) is drawn again, up to SPREAD_TRIES times (crowded samples give ill-conditioned poses)."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
@@ -214,20 +215,20 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     if not poses:
         return SearchResult(np.full((4, 4), np.nan), -np.inf, 0)
     poses = np.stack(poses)
-    # every hypothesis on a random subset of the points, the most likely SHORTLIST on all of them
+    # every hypothesis on a random subset of the points, the most likely `shortlist` on all of them
     subset = rng.choice(len(x3d), min(len(x3d), SCORING_POINTS), replace=False)
     rough = pose_scores(poses, x3d[subset], table[subset], K, image_hw, stride, grid_hw)
-    shortlist = poses[np.argsort(-rough)[:SHORTLIST]]
+    shortlist = poses[np.argsort(-rough)[:shortlist]]
     scores = pose_scores(shortlist, x3d, table, K, image_hw, stride, grid_hw)
     order = np.argsort(-scores, kind="stable")
     if not refine:
         return SearchResult(shortlist[order[0]], float(scores[order[0]]), len(poses))
-    # the best of the shortlist, then up to refine_top - 1 others not within DISTINCT_RADIUS of one taken
+    # the best of the shortlist, then up to refine_top - 1 others not within distinct_radius of one taken
     starts = [int(order[0])]
     for index in order[1:]:
         if len(starts) >= refine_top:
             break
-        if not any(_near(shortlist[index], shortlist[taken], DISTINCT_RADIUS) for taken in starts):
+        if not any(_near(shortlist[index], shortlist[taken], distinct_radius) for taken in starts):
             starts.append(int(index))
     pose, best_score = None, -np.inf
     for index in starts:

@@ -77,6 +77,7 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("eval.consistency_prior_scale=0.0", "eval.consistency_prior_scale"),  # the tiny model has no view prior
     ("eval.refine_extrapolate=0.0", "eval.refine_extrapolate"), ("eval.search_refine_top=0", "eval.search_refine_top"), ("eval.search_min_spread_px=-1.0", "eval.search_min_spread_px"),
     ("eval.refine_radius=(0.0, 10.0)", "eval.refine_radius"),
+    ("eval.search_shortlist=0", "eval.search_shortlist"), ("eval.search_distinct_radius=(1.0, -2.0)", "eval.search_distinct_radius"),
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])

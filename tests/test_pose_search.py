@@ -3,6 +3,7 @@ recovering a pose from noisy patch distributions (most points' argmax wrong)."""
 
 import cv2
 import numpy as np
+import pytest
 
 from ep2p_jax import geometry, pose_search
 
@@ -155,10 +156,11 @@ def test_start_at_prior_gives_a_confined_search_the_estimate_to_refine():
     assert geometry.pose_errors(found.pose, pose)[1] < 1.5 < geometry.pose_errors(estimate, pose)[1]
 
 
-def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch):
+@pytest.mark.parametrize("extra", [{}, {"shortlist": 128, "distinct_radius": (1.0, 10.0)}])
+def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch, extra):
     world, pose = _scene(2)
     log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 2)
-    single = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0)
+    single = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0, **extra)
     starts, results = [], []
     refine = pose_search._refine
 
@@ -168,15 +170,35 @@ def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch):
         return results[-1]
 
     monkeypatch.setattr(pose_search, "_refine", recording_refine)
-    several = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0, refine_top=4)
+    several = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0, refine_top=4,
+                                      **extra)
     assert len(starts) == 4
-    for i in range(4):  # the starts lie DISTINCT_RADIUS apart
+    radius = extra.get("distinct_radius", pose_search.DISTINCT_RADIUS)
+    for i in range(4):  # the starts lie the distinct radius apart
         for j in range(i):
-            assert not pose_search._near(starts[i], starts[j], pose_search.DISTINCT_RADIUS)
+            assert not pose_search._near(starts[i], starts[j], radius)
     # the first start is the single search's, refined the same way; the best of the four is returned
     np.testing.assert_allclose(results[0][1], single.log_likelihood, rtol=1e-12)
     assert several.log_likelihood == max(score for _, score in results) >= single.log_likelihood
     np.testing.assert_array_equal(several.pose, max(results, key=lambda r: r[1])[0])
+
+
+def test_shortlist_bounds_the_starts_and_is_the_most_likely_hypotheses(monkeypatch):
+    """search_pose's `shortlist`: the refined starts come from that many hypotheses (the best of the
+    rough scores): a shortlist of 2 gives 2 starts however many are asked for."""
+    world, pose = _scene(2)
+    log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 2)
+    starts = []
+    refine = pose_search._refine
+
+    def recording_refine(start, score, *args):
+        starts.append(start)
+        return refine(start, score, *args)
+
+    monkeypatch.setattr(pose_search, "_refine", recording_refine)
+    pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0, refine_top=4,
+                            shortlist=2, distinct_radius=(0.0, 0.0))
+    assert len(starts) == 2
 
 
 def test_min_spread_redraws_crowded_minimal_samples(monkeypatch):
