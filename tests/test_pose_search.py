@@ -183,7 +183,7 @@ def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch, extr
     np.testing.assert_array_equal(several.pose, max(results, key=lambda r: r[1])[0])
 
 
-def test_shortlist_bounds_the_starts_and_is_the_most_likely_hypotheses(monkeypatch):
+def test_shortlist_bounds_the_starts(monkeypatch):
     """search_pose's `shortlist`: the refined starts come from that many hypotheses (the best of the
     rough scores): a shortlist of 2 gives 2 starts however many are asked for."""
     world, pose = _scene(2)
