@@ -75,6 +75,8 @@ def main() -> None:
     parser.add_argument("--problems", type=int, default=8)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "pose_search.json"))
     args = parser.parse_args()
+    if args.problems < 1:
+        parser.error(f"--problems {args.problems}: give at least 1 problem")
     problems = [problem(seed) for seed in range(args.problems)]
     rows = []
     for name, extra in VARIANTS.items():
@@ -87,8 +89,9 @@ def main() -> None:
             cpu.append(time.process_time() - start_cpu)
             errors.append(tuple(float(e) for e in geometry.pose_errors(found.pose, truth))
                           if np.all(np.isfinite(found.pose)) else (np.inf, 180.0))
-        rows.append(error_row(errors, variant=name, wall_s=float(np.median(wall)), cpu_s=float(np.median(cpu)),
-                              vs_main_job=float(np.median(wall)) / (rows[0]["wall_s"] if rows else float(np.median(wall)))))
+        row = error_row(errors, variant=name, wall_s=float(np.median(wall)), cpu_s=float(np.median(cpu)))
+        row["vs_main_job"] = row["wall_s"] / (rows[0] if rows else row)["wall_s"]  # the first variant is the baseline
+        rows.append(row)
     print(f"{'variant':40s} | {'wall s':>6s} | {'cpu s':>6s} | {'x main':>6s} | {'0.25m 2deg':>10s} | {'1m 5deg':>7s} | "
           f"{'median m':>8s} | {'median deg':>10s}")
     for row in rows:

@@ -357,7 +357,7 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # gain at log(P eps)
     config.eval.search_outlier_mass = 1e-3
     # eval.pnp=likelihood: the guided rounds and hill climbing start from this many of the best shortlisted
-    # hypotheses lying apart (pose_search.DISTINCT_RADIUS), the best result kept (1 = the best one only)
+    # hypotheses lying eval.search_distinct_radius apart, the best result kept (1 = the best one only)
     config.eval.search_refine_top = 1
     # eval.pnp=likelihood: the hypotheses scored on all points (the rest on pose_search.SCORING_POINTS of them),
     # among which the refined starts are chosen, and how far apart those starts lie (metres, degrees)

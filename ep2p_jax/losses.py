@@ -351,11 +351,14 @@ def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, 
                       jitter_m: float = 0.0, jitter_deg: float = 0.0, least: float = 0.0) -> jax.Array:
     """The camera the point encoder renders and projects from (loss.render_pose_blend): the submap's
     own camera moved a fraction t ~ U(least, most) of the way to the query's true one (geometry.blend_poses;
-    least < 0, loss.render_pose_blend_least: sometimes beyond the own camera, away from the truth), then (loss.render_pose_jitter_m / _deg) its centre moved by up to jitter_m and its orientation
-    turned by up to jitter_deg, uniform magnitudes in random directions. At test time the same
-    encoder is given the current pose estimate (pose refinement), whose error has any direction."""
-    t = jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), view_pose.dtype)
-    t = most * t if least == 0 else least + (most - least) * t  # least 0 keeps the draw's bits as they were
+    least < 0, loss.render_pose_blend_least: sometimes beyond the own camera, away from the truth), then
+    (loss.render_pose_jitter_m / _deg) its centre moved by up to jitter_m and its orientation turned by up
+    to jitter_deg, uniform magnitudes in random directions. At test time the same encoder is given the
+    current pose estimate (pose refinement), whose error has any direction."""
+    u = jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), view_pose.dtype)
+    # least 0 traces the program the plain blend always had (an extra add could change XLA's fusion and the
+    # last bits of the main job's training)
+    t = most * u if least == 0 else least + (most - least) * u
     pose = geometry.blend_poses(view_pose, pose_gt, t)
     if jitter_m <= 0 and jitter_deg <= 0:
         return pose

@@ -177,8 +177,9 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     hypotheses (render and compare: the refinement may start from the current estimate, and a search
     confined near it always has a candidate). refine_top: the guided rounds and hill climbing run from the
     best refine_top of the `shortlist` best hypotheses that lie distinct_radius (m, deg) apart (locally
-    optimised RANSAC), and the best result is kept. min_spread_px > 0: a minimal sample whose patch centres lie closer than this
-    (any pair) is drawn again, up to SPREAD_TRIES times (crowded samples give ill-conditioned poses)."""
+    optimised RANSAC), and the best result is kept. min_spread_px > 0: a minimal sample whose patch
+    centres lie closer than this (any pair) is drawn again, up to SPREAD_TRIES times (crowded samples give
+    ill-conditioned poses)."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
     table = score_table(log_q, score, outlier_mass)

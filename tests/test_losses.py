@@ -286,22 +286,33 @@ def test_from_step_runs_the_term_only_from_its_start():
     assert float(grad(2.0, jnp.int32(4))) == 0.0 and float(grad(2.0, jnp.int32(6))) == 4.0
 
 
+def _own_and_true_camera(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two cameras T_cw f64[4, 4]: a randomly turned and placed "own" one and an unturned "true" one."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    own, truth = np.eye(4), np.eye(4)
+    own[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    own[:3, 3], truth[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+    return own, truth
+
+
+def _blended(own, truth, count: int, key: int = 0, **options) -> np.ndarray:
+    """f64[count, 4, 4]: losses.blended_view_pose(own, truth, k, **options) for `count` keys split from `key`."""
+    with jax.enable_x64(True):
+        keys = jax.random.split(jax.random.PRNGKey(key), count)
+        return np.asarray(jax.jit(jax.vmap(lambda k: losses.blended_view_pose(
+            jnp.asarray(own), jnp.asarray(truth), k, **options)))(keys))
+
+
 def test_render_pose_jitter_moves_and_turns_within_its_bounds_in_every_direction():
     """losses.blended_view_pose with a jitter: the blended camera (scipy-independent check: jitter 0
     gives geometry.blend_poses exactly), then centre moves <= jitter_m and rotations <= jitter_deg
     (measured with scipy), uniform magnitudes (mean ~ half the bound) and no preferred direction."""
     from scipy.spatial.transform import Rotation
 
-    rng = np.random.default_rng(3)
-    with jax.enable_x64(True):
-        own, truth = np.eye(4), np.eye(4)
-        own[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
-        own[:3, 3], truth[:3, 3] = rng.normal(size=3), rng.normal(size=3)
-        keys = jax.random.split(jax.random.PRNGKey(0), 2000)
-        def draw(jitter_m, jitter_deg):
-            return np.asarray(jax.jit(jax.vmap(lambda key: losses.blended_view_pose(
-                jnp.asarray(own), jnp.asarray(truth), key, most=0.5, jitter_m=jitter_m, jitter_deg=jitter_deg)))(keys))
-        plain, jittered = draw(0.0, 0.0), draw(0.8, 12.0)
+    own, truth = _own_and_true_camera(3)
+    plain, jittered = (_blended(own, truth, 2000, most=0.5, jitter_m=m, jitter_deg=d) for m, d in ((0.0, 0.0), (0.8, 12.0)))
     centre = lambda p: -np.swapaxes(p[:, :3, :3], 1, 2) @ p[:, :3, 3:4]  # noqa: E731
     moves = (centre(jittered) - centre(plain))[..., 0]
     turns = Rotation.from_matrix(np.swapaxes(jittered[:, :3, :3], 1, 2)) * Rotation.from_matrix(
@@ -330,19 +341,12 @@ def test_render_pose_blend_least_draws_cameras_beyond_the_own_one_on_the_same_li
     """loss.render_pose_blend_least < 0: the blended centres lie on the line through the own and true
     cameras at fractions uniform over [least, most] (checked against the projection of each centre on
     that line, in float64), orientations on the same geodesic (the centre's fraction gives the
-    rotation's), and least 0 draws exactly the fractions of the plain blend (the same bits)."""
+    rotation's), and least 0 draws the plain blend's fractions scaled by `most`."""
     from scipy.spatial.transform import Rotation
 
-    rng = np.random.default_rng(4)
-    with jax.enable_x64(True):
-        own, truth = np.eye(4), np.eye(4)
-        own[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
-        own[:3, 3], truth[:3, 3] = rng.normal(size=3), rng.normal(size=3)
-        keys = jax.random.split(jax.random.PRNGKey(1), 4000)
-        def draw(least, most):
-            return np.asarray(jax.jit(jax.vmap(lambda key: losses.blended_view_pose(
-                jnp.asarray(own), jnp.asarray(truth), key, most=most, least=least)))(keys))
-        beyond, plain, zero = draw(-0.5, 1.0), draw(0.0, 1.0), draw(0.0, 0.6)
+    own, truth = _own_and_true_camera(4)
+    beyond, plain, zero = (_blended(own, truth, 4000, key=1, least=least, most=most)
+                           for least, most in ((-0.5, 1.0), (0.0, 1.0), (0.0, 0.6)))
     centre = lambda p: (-np.swapaxes(p[:, :3, :3], 1, 2) @ p[:, :3, 3:4])[..., 0]  # noqa: E731
     start, segment = centre(own[None])[0], centre(truth[None])[0] - centre(own[None])[0]
     fractions = (centre(beyond) - start) @ segment / (segment @ segment)

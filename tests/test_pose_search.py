@@ -184,8 +184,8 @@ def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch, extr
 
 
 def test_shortlist_bounds_the_starts(monkeypatch):
-    """search_pose's `shortlist`: the refined starts come from that many hypotheses (the best of the
-    rough scores): a shortlist of 2 gives 2 starts however many are asked for."""
+    """search_pose's `shortlist`: the refined starts are chosen among that many hypotheses, so a shortlist
+    of 2 gives 2 starts however many are asked for (with no distance between starts required)."""
     world, pose = _scene(2)
     log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 2)
     starts = []
