@@ -25,7 +25,7 @@ from tqdm import tqdm
 from ep2p_jax import compile_cache, compiled
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
-from ep2p_jax import geometry, metrics, pnp, pose_files, pose_search
+from ep2p_jax import flow_refine, geometry, metrics, pnp, pose_files, pose_search
 from ep2p_jax.data import benchmark
 from ep2p_jax.models import heads
 from ep2p_jax.models.ep2p import EP2PLoc
@@ -288,6 +288,22 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     return pose, inliers
 
 
+def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, query: Query,
+                 db: database_lib.DatabaseArrays, retrieved: np.ndarray) -> np.ndarray:
+    """eval.flow_refine_rounds: the estimate (anchor frame) refined by optical flow between the query and the
+    retrieved submaps' coloured points rendered from it (`flow_refine.refine_pose`): f64[4, 4]."""
+    points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(retrieved)))
+    colours = np.asarray(jax.device_get(db.colours[jnp.asarray(retrieved)]), np.float32).reshape(-1, 3)
+    if len(colours) != len(points):
+        raise ValueError("eval.flow_refine_rounds needs the database's point colours (model.point.colour_features)")
+    image = np.clip(np.round((np.asarray(query.pixels, np.float32) + 1.0) * 127.5), 0, 255).astype(np.uint8)
+    keep = np.flatnonzero(valid)
+    refined = flow_refine.refine_pose(pose_local, points[keep], (colours[keep] + 1.0) * 127.5, image,
+                                      np.asarray(query.K, np.float64), int(config.eval.flow_refine_rounds),
+                                      float(config.eval.flow_refine_threshold_px))
+    return refined.pose
+
+
 def make_reclassify(model: EP2PLoc) -> Callable:
     """Jitted (params, pixels, db, retrieved, pose_local f32[4, 4] (anchor frame), K) -> log q(class)
     f32[k, B, P + 1]: every retrieved submap encoded again from the camera pose_local (its rendered view,
@@ -484,14 +500,17 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
     # at this factor of the (already tempered) params' strength; 1 = the rounds' own classification
     factor = float(config.eval.consistency_prior_scale)
     consistency_params = None if factor == 1.0 or solver != "likelihood" else temper_view_prior(params, factor)
+    flow_rounds = int(config.eval.flow_refine_rounds)
 
     def localize(query: Query, db: database_lib.DatabaseArrays) -> LocalizeOutput:
         _check_inputs(config, query, db)
         out = core(params, Query(jnp.asarray(query.pixels, jnp.float32), jnp.asarray(query.K, jnp.float32)), db)
-        if solver == "learned":
+        if solver == "learned" and flow_rounds == 0:
             return out
         out = jax.device_get(out)
-        if solver == "likelihood":
+        if solver == "learned":
+            pose_local, inliers = np.asarray(out.pose_local, np.float64), int(out.inliers)
+        elif solver == "likelihood":
             reclassify = consistency_reclassify = None
             if int(config.eval.refine_rounds) > 0 or int(config.eval.start_views) > 0:
                 refine_fn = _reclassifier(config)
@@ -507,6 +526,8 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
         else:
             pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
                                               float(config.eval.ransac_threshold_px))
+        if flow_rounds > 0:
+            pose_local = flow_refined(config, pose_local, query, db, out.retrieved)
         anchor = int(out.retrieved[0])
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
         return out._replace(pose=world_pose_f64(pose_local, centroid).astype(np.float32),

@@ -17,7 +17,9 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
 - localization by the pose search over the patch distributions with render-and-compare rounds
   (`eval.pnp=likelihood`, `eval.refine_rounds`), the only solver these distributions localize with,
   the view prior at half its learned strength (`eval.view_prior_scale`), 6,000 minimal samples per
-  search and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`).
+  search and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`);
+- the estimate refined by optical flow between the query and the retrieved submaps' coloured points
+  rendered from it (`eval.flow_refine_rounds`): estimates within a few degrees become precise ones.
 The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
 did not move localization (docs/probes.md, session 7).
 """
@@ -67,4 +69,8 @@ def get_config():
     # over four benchmark seeds, every seed higher, with the model trained as before)
     config.eval.search_hypotheses = 6000
     config.eval.search_outlier_mass = 1e-6
+    # the estimate refined by optical flow against the retrieved submaps' coloured points rendered from it
+    # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: on the main job's estimates of four benchmark
+    # seeds, 324 queries, (1 m, 5 deg) 55 -> 108 and (0.25 m, 2 deg) 8 -> 90 in an offline measurement)
+    config.eval.flow_refine_rounds = 3
     return config

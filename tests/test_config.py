@@ -78,6 +78,9 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("eval.refine_extrapolate=0.0", "eval.refine_extrapolate"), ("eval.search_refine_top=0", "eval.search_refine_top"), ("eval.search_min_spread_px=-1.0", "eval.search_min_spread_px"),
     ("eval.refine_radius=(0.0, 10.0)", "eval.refine_radius"),
     ("eval.search_shortlist=0", "eval.search_shortlist"), ("eval.search_distinct_radius=(1.0, -2.0)", "eval.search_distinct_radius"),
+    ("eval.flow_refine_rounds=-1", "eval.flow_refine_rounds"),
+    ("eval.flow_refine_rounds=2", "eval.flow_refine_rounds"),  # the tiny model reads no colours
+    ("eval.flow_refine_threshold_px=0.0", "eval.flow_refine_threshold_px"),
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])
@@ -106,7 +109,7 @@ def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
         "model.image.depths", "model.image.num_heads", "model.image.window",
         "loss.patch_loss", "loss.render_pose_blend", "loss.pixel_start_step", "loss.kl_start_step",
         "train.learning_rate", "eval.pnp", "eval.refine_rounds", "eval.view_prior_scale",
-        "eval.search_hypotheses", "eval.search_outlier_mass"}
+        "eval.search_hypotheses", "eval.search_outlier_mass", "eval.flow_refine_rounds"}
     assert view["data"]["synthetic_preset"] == "textured" and view["eval"]["pnp"] == "likelihood"
     from ep2p_jax.models.ep2p import EP2PLoc
 
