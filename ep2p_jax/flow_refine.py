@@ -5,7 +5,9 @@ One round from the estimate T (world->camera, the points' frame):
 1. `render_points`: the map points seen from T are drawn into an image of the query's size with their
    colours: a point is seen when its depth is within DEPTH_SLACK of the depth map opened as IPR opens it
    (ipr.py: the minimum then the maximum over DEPTH_WINDOW_PX windows), and every seen point is drawn
-   over a (2 SPLAT_RADIUS_PX + 1)^2 square, the nearest point winning each pixel; the holes are inpainted.
+   over a (2 SPLAT_RADIUS_PX + 1)^2 square: a pixel shows the nearest point whose own pixel it is, else the
+   nearest whose square covers it (squares only fill holes; letting the nearest square win shifted the
+   texture on slanted surfaces and biased the pose by ~10 cm in the tests' room); the holes are inpainted.
 2. `local_contrast`: both images grey, minus their local mean and over their local spread (the map
    stores unlit material colours, the query is lit: shading changes brightness and contrast per surface).
 3. Dense Farneback optical flow from the rendering to the query, read at each seen point's projection:
@@ -91,14 +93,16 @@ def render_points(points: np.ndarray, colours: np.ndarray, pose: np.ndarray, K: 
     opened = cv2.dilate(opened, window, borderType=cv2.BORDER_CONSTANT, borderValue=-EMPTY_DEPTH)
     seen = z <= opened[row, col] * (1.0 + DEPTH_SLACK) + DEPTH_MARGIN_M
     index, uv, col, row, z = index[seen], uv[seen], col[seen], row[seen], z[seen]
-    # every seen point over its square; per pixel the nearest (lexsort: by pixel, then depth)
+    # every seen point over its square; per pixel the points whose own pixel it is first (a square's ring
+    # only fills holes: nearer points' squares would otherwise shift the texture), then the nearest
     offsets = np.arange(-SPLAT_RADIUS_PX, SPLAT_RADIUS_PX + 1)
     du, dv = (d.reshape(-1) for d in np.meshgrid(offsets, offsets))
     cols, rows = (col[:, None] + du).reshape(-1), (row[:, None] + dv).reshape(-1)
     owner = np.repeat(np.arange(len(index)), len(du))
+    ring = np.tile(np.maximum(np.abs(du), np.abs(dv)), len(index))
     ok = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-    pixel, owner, depth_at = rows[ok] * width + cols[ok], owner[ok], np.repeat(z, len(du))[ok]
-    order = np.lexsort((depth_at, pixel))
+    pixel, owner, depth_at, ring = rows[ok] * width + cols[ok], owner[ok], np.repeat(z, len(du))[ok], ring[ok]
+    order = np.lexsort((depth_at, ring, pixel))
     pixel, first = np.unique(pixel[order], return_index=True)
     image = np.zeros((height * width, 3), np.uint8)
     image[pixel] = np.clip(np.round(colours[index[owner[order][first]]]), 0, 255).astype(np.uint8)
@@ -119,17 +123,24 @@ def local_contrast(image: np.ndarray) -> np.ndarray:
 
 def flow_at(source: np.ndarray, target: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Farneback flow from u8[H, W] `source` to `target`, bilinear at pixels uv f[V, 2]: f64[V, 2]."""
-    flow = cv2.calcOpticalFlowFarneback(source, target, None, *FARNEBACK, 0)
-    xy = np.asarray(uv, np.float32).reshape(-1, 1, 2)
-    return cv2.remap(flow, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-                     ).reshape(-1, 2).astype(np.float64)
+    flow = cv2.calcOpticalFlowFarneback(source, target, None, *FARNEBACK, 0).astype(np.float64)
+    height, width = flow.shape[:2]
+    u = np.clip(np.asarray(uv, np.float64)[:, 0], 0, width - 1)
+    v = np.clip(np.asarray(uv, np.float64)[:, 1], 0, height - 1)
+    u0, v0 = np.minimum(u.astype(np.int64), width - 2), np.minimum(v.astype(np.int64), height - 2)
+    du, dv = (u - u0)[:, None], (v - v0)[:, None]
+    return ((1 - du) * (1 - dv) * flow[v0, u0] + du * (1 - dv) * flow[v0, u0 + 1]
+            + (1 - du) * dv * flow[v0 + 1, u0] + du * dv * flow[v0 + 1, u0 + 1])
 
 
 def pose_step(pose_a: np.ndarray, pose_b: np.ndarray) -> tuple[float, float]:
     """(camera-centre distance in metres, rotation angle in degrees) between two T_cw."""
     centre_a, centre_b = -pose_a[:3, :3].T @ pose_a[:3, 3], -pose_b[:3, :3].T @ pose_b[:3, 3]
-    cosine = (np.trace(pose_a[:3, :3] @ pose_b[:3, :3].T) - 1.0) / 2.0
-    return float(np.linalg.norm(centre_a - centre_b)), float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+    relative = pose_a[:3, :3] @ pose_b[:3, :3].T
+    sine = np.linalg.norm([relative[2, 1] - relative[1, 2], relative[0, 2] - relative[2, 0],
+                           relative[1, 0] - relative[0, 1]]) / 2.0
+    angle = np.arctan2(sine, (np.trace(relative) - 1.0) / 2.0)  # exact near 0, unlike arccos
+    return float(np.linalg.norm(centre_a - centre_b)), float(np.degrees(angle))
 
 
 def solve_from_flow(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px: float,
