@@ -197,8 +197,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "1.0 for a model without model.point.view_prior (there is no prior to scale)")
     need(config.eval.ransac_threshold_px > 0, "eval.ransac_threshold_px", "> 0 pixels")
     need(int(config.eval.flow_refine_rounds) >= 0, "eval.flow_refine_rounds", "an integer >= 0 (0 = off)")
-    need(int(config.eval.flow_refine_rounds) == 0 or config.model.point.colour_features, "eval.flow_refine_rounds",
-         "0 for a model without model.point.colour_features (the database then holds no point colours to render)")
+    need(int(config.eval.flow_refine_rounds) == 0 or config.model.point.colour_features or config.model.point.view_image,
+         "eval.flow_refine_rounds", "0 for a model that reads no colours (model.point.colour_features or view_image: "
+         "the database then holds no point colours to render)")
     need(float(config.eval.flow_refine_threshold_px) > 0, "eval.flow_refine_threshold_px", "> 0 pixels")
     point = config.model.point
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
@@ -395,7 +396,7 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.view_prior_scale = 1.0
     # > 0: the estimate (any eval.pnp) refined by this many rounds of optical flow between the query and the
     # retrieved submaps' coloured points rendered from it, EPnP + RANSAC at eval.flow_refine_threshold_px
-    # (ep2p_jax/flow_refine.py; needs model.point.colour_features); 0 = off
+    # (ep2p_jax/flow_refine.py; needs a model that reads colours, whose database stores them); 0 = off
     config.eval.flow_refine_rounds = 0
     config.eval.flow_refine_threshold_px = 2.0
     config.eval.ipr = True

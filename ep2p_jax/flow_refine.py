@@ -93,16 +93,16 @@ def render_points(points: np.ndarray, colours: np.ndarray, pose: np.ndarray, K: 
     opened = cv2.dilate(opened, window, borderType=cv2.BORDER_CONSTANT, borderValue=-EMPTY_DEPTH)
     seen = z <= opened[row, col] * (1.0 + DEPTH_SLACK) + DEPTH_MARGIN_M
     index, uv, col, row, z = index[seen], uv[seen], col[seen], row[seen], z[seen]
-    # every seen point over its square; per pixel the points whose own pixel it is first (a square's ring
-    # only fills holes: nearer points' squares would otherwise shift the texture), then the nearest
+    # every seen point over its square; per pixel the points whose own pixel it is first (the rest of a
+    # square only fills holes: nearer points' squares would otherwise shift the texture), then the nearest
     offsets = np.arange(-SPLAT_RADIUS_PX, SPLAT_RADIUS_PX + 1)
     du, dv = (d.reshape(-1) for d in np.meshgrid(offsets, offsets))
     cols, rows = (col[:, None] + du).reshape(-1), (row[:, None] + dv).reshape(-1)
     owner = np.repeat(np.arange(len(index)), len(du))
-    ring = np.tile(np.maximum(np.abs(du), np.abs(dv)), len(index))
+    not_own = np.tile((du != 0) | (dv != 0), len(index))  # not the point's own pixel
     ok = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-    pixel, owner, depth_at, ring = rows[ok] * width + cols[ok], owner[ok], np.repeat(z, len(du))[ok], ring[ok]
-    order = np.lexsort((depth_at, ring, pixel))
+    pixel, owner, depth_at, not_own = rows[ok] * width + cols[ok], owner[ok], np.repeat(z, len(du))[ok], not_own[ok]
+    order = np.lexsort((depth_at, not_own, pixel))
     pixel, first = np.unique(pixel[order], return_index=True)
     image = np.zeros((height * width, 3), np.uint8)
     image[pixel] = np.clip(np.round(colours[index[owner[order][first]]]), 0, 255).astype(np.uint8)
@@ -143,12 +143,11 @@ def pose_step(pose_a: np.ndarray, pose_b: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(centre_a - centre_b)), float(np.degrees(angle))
 
 
-def solve_from_flow(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px: float,
-                    seed: int = 0) -> tuple[np.ndarray | None, int]:
-    """EPnP + RANSAC (cv2, seeded), then Levenberg-Marquardt on the inliers: (T_cw f64[4, 4] or None, inliers)."""
+def solve_from_flow(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px: float) -> tuple[np.ndarray | None, int]:
+    """EPnP + RANSAC, then Levenberg-Marquardt on the inliers: (T_cw f64[4, 4] or None, inliers). OpenCV's
+    RANSAC draws from its own fixed-seed generator: the same input gives the same pose (tested)."""
     if len(x3d) < 6:
         return None, 0
-    cv2.setRNGSeed(seed)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(x3d, x2d, K, None, iterationsCount=RANSAC_ITERATIONS,
                                                  reprojectionError=threshold_px, confidence=0.99,
                                                  flags=cv2.SOLVEPNP_EPNP)
@@ -185,7 +184,7 @@ def refine_pose(pose: np.ndarray, points: np.ndarray, colours: np.ndarray, image
         if len(view.seen) < MIN_SEEN:
             break
         x2d = view.uv + flow_at(local_contrast(view.image), query, view.uv)
-        found, inliers = solve_from_flow(points[view.seen], x2d, K, threshold_px, seed=index)
+        found, inliers = solve_from_flow(points[view.seen], x2d, K, threshold_px)
         if found is None or inliers < MIN_INLIER_FRACTION * len(view.seen):
             break
         metres, degrees = pose_step(found, result.pose)

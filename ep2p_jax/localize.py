@@ -61,8 +61,9 @@ class LocalizeOutput(NamedTuple):
     pose: jax.Array  # f32[4, 4] world T_cw (NaN when < MIN_CORRESPONDENCES correspondences)
     pose_local: jax.Array  # f32[4, 4] T_cw in the frame of the anchor's centroid (x - centroid)
     retrieved: jax.Array  # i32[k] database indices by increasing distance; anchor = retrieved[0]
-    inliers: jax.Array  # i32[] correspondences reprojecting within INLIER_THRESHOLD_PX
-    cost: jax.Array  # f32[] PnP cost at the solution (NaN for epnp_ransac)
+    inliers: jax.Array  # i32[] correspondences reprojecting within INLIER_THRESHOLD_PX (the solver's pose,
+    #                     before eval.flow_refine_rounds; eval.pnp=likelihood: points at their likeliest class)
+    cost: jax.Array  # f32[] PnP cost at the solution (NaN for epnp_ransac; the solver's pose, likewise)
     success: jax.Array  # bool[] solver converged, well conditioned, >= MIN_SUCCESS_INLIERS inliers
     num_correspondences: jax.Array  # i32[]
     global_dist: jax.Array  # f32[S] descriptor distance to every submap
@@ -295,7 +296,8 @@ def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, quer
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(retrieved)))
     colours = np.asarray(jax.device_get(db.colours[jnp.asarray(retrieved)]), np.float32).reshape(-1, 3)
     if len(colours) != len(points):
-        raise ValueError("eval.flow_refine_rounds needs the database's point colours (model.point.colour_features)")
+        raise ValueError("eval.flow_refine_rounds needs the database's point colours (a model with "
+                         "model.point.colour_features or view_image)")
     image = np.clip(np.round((np.asarray(query.pixels, np.float32) + 1.0) * 127.5), 0, 255).astype(np.uint8)
     keep = np.flatnonzero(valid)
     refined = flow_refine.refine_pose(pose_local, points[keep], (colours[keep] + 1.0) * 127.5, image,
@@ -530,9 +532,12 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
             pose_local = flow_refined(config, pose_local, query, db, out.retrieved)
         anchor = int(out.retrieved[0])
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
+        success = bool(np.all(np.isfinite(pose_local)) and inliers >= MIN_SUCCESS_INLIERS)
+        if solver == "learned":  # the solver's own test too (converged, well conditioned)
+            success = success and bool(out.success)
         return out._replace(pose=world_pose_f64(pose_local, centroid).astype(np.float32),
                             pose_local=pose_local.astype(np.float32), inliers=np.int32(inliers),
-                            success=np.bool_(np.all(np.isfinite(pose_local)) and inliers >= MIN_SUCCESS_INLIERS))
+                            success=np.bool_(success))
 
     localize.num_traces = lambda: compiled.trace_count(CORE_TRACES)
     localize.solver = solver

@@ -2,6 +2,8 @@
 (pixel loops), exact ray casting in a box room with an obstacle, a known image shift, exact
 correspondences through outliers, and the whole refinement on an analytically rendered, lit room."""
 
+import types
+
 import cv2
 import jax.numpy as jnp
 import numpy as np
@@ -110,6 +112,23 @@ def test_flow_at_reads_a_known_shift():
     assert np.median(np.linalg.norm(flow - shift, axis=1)) < 0.2, np.median(flow, 0)
 
 
+def test_flow_at_interpolates_the_flow_field_bilinearly(monkeypatch):
+    """An affine flow field is reproduced exactly by bilinear interpolation: at random sub-pixel points, on
+    the last row and column, and clamped to the border outside the image."""
+    h, w = 12, 17
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    field = np.stack([0.5 + 0.3 * u - 0.2 * v, -1.0 + 0.1 * u + 0.4 * v], -1)
+    monkeypatch.setattr(flow_refine.cv2, "calcOpticalFlowFarneback", lambda *args: field)
+    rng = np.random.default_rng(8)
+    uv = np.concatenate([rng.uniform([0, 0], [w - 1, h - 1], (50, 2)), [[w - 1, h - 1], [w - 1, 3.3], [2.7, h - 1]]])
+    want = np.stack([0.5 + 0.3 * uv[:, 0] - 0.2 * uv[:, 1], -1.0 + 0.1 * uv[:, 0] + 0.4 * uv[:, 1]], -1)
+    blank = np.zeros((h, w), np.uint8)
+    np.testing.assert_allclose(flow_refine.flow_at(blank, blank, uv), want, atol=1e-5)
+    outside = np.array([[-3.0, 2.0], [w + 4.0, h + 1.0]])
+    np.testing.assert_allclose(flow_refine.flow_at(blank, blank, outside),
+                               [field[2, 0], field[h - 1, w - 1]], atol=1e-5)
+
+
 def test_solve_from_flow_recovers_the_pose_through_outliers():
     rng = np.random.default_rng(4)
     x3d = rng.uniform([-3, -2, 3], [3, 2, 9], (400, 3))
@@ -119,6 +138,10 @@ def test_solve_from_flow_recovers_the_pose_through_outliers():
     found, inliers = flow_refine.solve_from_flow(x3d, uv, K, 2.0)
     metres, degrees = flow_refine.pose_step(found, pose)
     assert metres < 1e-4 and degrees < 1e-3 and 275 <= inliers <= 285
+    cv2.setRNGSeed(123)  # OpenCV's RANSAC keeps its own generator: the same input, the same answer
+    again = flow_refine.solve_from_flow(x3d, uv, K, 2.0)
+    np.testing.assert_array_equal(again[0], found)
+    assert again[1] == inliers
     assert flow_refine.solve_from_flow(x3d[:5], uv[:5], K, 2.0) == (None, 0)
     assert flow_refine.pose_step(pose, pose) == pytest.approx((0.0, 0.0), abs=1e-5)
 
@@ -137,10 +160,7 @@ def test_refine_pose_converges_on_a_lit_room_and_leaves_what_it_cannot_refine(sc
     failed = np.full((4, 4), np.nan)
     out = flow_refine.refine_pose(failed, points, colours, image, K, rounds=3)
     assert out.rounds == 0 and np.isnan(out.pose).all()
-    far = perturbed(TRUTH, 0.0, 150.0, rng)  # looking away from the room's texture it was given
-    out = flow_refine.refine_pose(far, points[:20], colours[:20], image, K, rounds=3)
-    assert out.rounds == 0
-    np.testing.assert_array_equal(out.pose, far)
+    assert flow_refine.refine_pose(start, points[:20], colours[:20], image, K, rounds=3).rounds == 0  # < MIN_SEEN
     with pytest.raises(ValueError, match="image must be u8"):
         flow_refine.refine_pose(start, points, colours, image.astype(np.float32), K, rounds=1)
     with pytest.raises(ValueError, match="colours must be"):
@@ -189,3 +209,79 @@ def test_localize_refines_the_anchor_frame_estimate_on_the_retrieved_points(scen
     no_colours = db._replace(colours=jnp.zeros((2, 0, 3), jnp.float16))
     with pytest.raises(ValueError, match="model.point.colour_features"):
         localize.flow_refined(config, start_local, query, no_colours, retrieved)
+
+
+def test_refine_pose_keeps_no_round_that_fails_its_tests(scene, monkeypatch):
+    """A round's pose is dropped (and the refinement stops) when RANSAC keeps too few of the seen points or
+    the step is beyond MAX_STEP; the rounds before it stay."""
+    points, colours, image = scene
+    start = perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(9))
+    calls = []
+    real = flow_refine.solve_from_flow
+
+    def stand_in(x3d, x2d, K_, threshold_px, answers):
+        calls.append(len(x3d))
+        found, inliers = real(x3d, x2d, K_, threshold_px)
+        return answers[len(calls) - 1](found, inliers, len(x3d))
+
+    too_far = lambda found, inliers, n: (perturbed(found, 2.0, 0.0, np.random.default_rng(0)), n)  # noqa: E731
+    too_few = lambda found, inliers, n: (found, int(0.19 * n))  # noqa: E731
+    as_is = lambda found, inliers, n: (found, inliers)  # noqa: E731
+    turned = lambda found, inliers, n: (perturbed(found, 0.0, 25.0, np.random.default_rng(0)), n)  # noqa: E731
+    for answers, kept in (((too_far,), 0), ((too_few,), 0), ((turned,), 0), ((as_is, too_few, as_is), 1),
+                          ((as_is, as_is, too_far), 2)):
+        calls.clear()
+        monkeypatch.setattr(flow_refine, "solve_from_flow",
+                            lambda *args, answers=answers: stand_in(*args, answers=answers))
+        out = flow_refine.refine_pose(start, points, colours, image, K, rounds=3)
+        assert out.rounds == kept and len(calls) == min(kept + 1, 3), (answers, out.rounds, calls)
+        if kept == 0:
+            np.testing.assert_array_equal(out.pose, start)
+    monkeypatch.setattr(flow_refine, "solve_from_flow", real)
+    far = perturbed(TRUTH, 0.0, 150.0, np.random.default_rng(10))  # looking at walls whose texture it was not given
+    out = flow_refine.refine_pose(far, points, colours, image, K, rounds=3)
+    assert out.rounds == 0 or flow_refine.pose_step(out.pose, far)[1] <= 3 * flow_refine.MAX_STEP[1], out
+
+
+def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_test(monkeypatch):
+    """make_localize with eval.flow_refine_rounds > 0: the learned solver's output is refined on the host too
+    (pose and pose_local replaced, success still needing the solver's own flag); with 0 it is returned as is."""
+    import os
+
+    from ep2p_jax import config as config_lib
+
+    config = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "..", "experiments", "tiny.py"))
+    solved = np.eye(4, dtype=np.float32)
+    solved[2, 3] = 3.0
+    refined = np.eye(4)
+    refined[0, 3] = 0.25
+
+    def core_output(success):
+        nothing = np.zeros(0, np.float32)
+        return localize.LocalizeOutput(
+            pose=solved, pose_local=solved, retrieved=np.array([1, 0], np.int32), inliers=np.int32(40),
+            cost=np.float32(1.0), success=np.bool_(success), num_correspondences=np.int32(50), global_dist=nothing,
+            patch_class=nothing, match_index=nothing, x2d=nothing, x3d=nothing, w2d=nothing, match_valid=nothing,
+            best_patch=nothing, class_log_prob=nothing)
+
+    seen = []
+    monkeypatch.setattr(localize, "_check_inputs", lambda *args: None)
+    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query, db, retrieved: (
+        seen.append((np.asarray(pose).copy(), np.asarray(retrieved).copy())) or refined))
+    centroid = np.array([[1.0, 2.0, 3.0], [5.0, -1.0, 0.5]], np.float32)
+    db = types.SimpleNamespace(centroid_hi=centroid, centroid_lo=np.zeros_like(centroid))
+    query = localize.Query(np.zeros((*config.model.image_hw, 3), np.float32), K)
+    for success in (True, False):
+        monkeypatch.setattr(localize, "_core", lambda config_, solver: (lambda params, query, db_: core_output(success)))
+        config.eval.flow_refine_rounds = 2
+        out = localize.make_localize(config, params=None, solver="learned")(query, db)
+        np.testing.assert_array_equal(seen[-1][0], solved)
+        np.testing.assert_array_equal(seen[-1][1], [1, 0])
+        np.testing.assert_allclose(out.pose_local, refined)
+        np.testing.assert_allclose(out.pose, geometry.pose_in_frame_f64(refined, -centroid[1].astype(np.float64)),
+                                   atol=1e-6)
+        assert bool(out.success) == success and int(out.inliers) == 40
+    config.eval.flow_refine_rounds = 0
+    count = len(seen)
+    out = localize.make_localize(config, params=None, solver="learned")(query, db)
+    assert len(seen) == count and out.pose is solved
