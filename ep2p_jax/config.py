@@ -201,6 +201,13 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "eval.flow_refine_rounds", "0 for a model that reads no colours (model.point.colour_features or view_image: "
          "the database then holds no point colours to render)")
     need(float(config.eval.flow_refine_threshold_px) > 0, "eval.flow_refine_threshold_px", "> 0 pixels")
+    need(int(config.eval.flow_refine_starts) >= 0, "eval.flow_refine_starts", "an integer >= 0 (0 = off)")
+    need(int(config.eval.flow_refine_starts) == 0 or (int(config.eval.flow_refine_rounds) > 0
+                                                        and config.eval.pnp == "likelihood"),
+         "eval.flow_refine_starts", "0 unless eval.flow_refine_rounds > 0 and eval.pnp = 'likelihood' (the starts "
+         "are the pose search's, refined by the flow)")
+    need(int(config.eval.flow_refine_starts) <= int(config.eval.search_shortlist), "eval.flow_refine_starts",
+         "at most eval.search_shortlist (the starts are chosen among the shortlist)")
     point = config.model.point
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
     need(int(point.view_cross_layers) == 0 or point.view_image, "model.point.view_cross_layers",
@@ -399,6 +406,11 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # (ep2p_jax/flow_refine.py; needs a model that reads colours, whose database stores them); 0 = off
     config.eval.flow_refine_rounds = 0
     config.eval.flow_refine_threshold_px = 2.0
+    # eval.pnp=likelihood with eval.flow_refine_rounds: > 0 = the first pose search refines this many starts
+    # (eval.search_shortlist, eval.search_distinct_radius) and each joins the estimate as a candidate of the flow
+    # refinement; the refined candidate whose drawing agrees best with the query wins
+    # (flow_refine.refine_best); 0 = the estimate only
+    config.eval.flow_refine_starts = 0
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

@@ -42,6 +42,7 @@ MIN_SEEN = 30  # fewer seen points: no round
 RANSAC_ITERATIONS = 300
 MIN_INLIER_FRACTION = 0.2
 MAX_STEP = (1.5, 20.0)  # metres, degrees: a larger step is a flow that failed, not a correction
+MIN_COVERED = 100  # `rendering_agreement`: fewer drawn pixels score -1
 
 
 class Rendering(NamedTuple):
@@ -192,3 +193,35 @@ def refine_pose(pose: np.ndarray, points: np.ndarray, colours: np.ndarray, image
             break
         result = FlowRefinement(found, index + 1, inliers / len(view.seen))
     return result
+
+
+def rendering_agreement(pose: np.ndarray, points: np.ndarray, colours: np.ndarray, image: np.ndarray,
+                        K: np.ndarray) -> float:
+    """How well the points drawn from T_cw `pose` agree with the query `image` u8[H, W, 3]: the correlation of
+    the two `local_contrast` images over the drawn pixels, in [-1, 1]; -1 with fewer than MIN_COVERED of them
+    or a non-finite pose (the test between refined candidates, `refine_best`)."""
+    if not np.all(np.isfinite(pose)):
+        return -1.0
+    view = render_points(points, colours, pose, K, image.shape[:2])
+    if view.covered.sum() < MIN_COVERED:
+        return -1.0
+    drawn = local_contrast(view.image)[view.covered].astype(np.float64)
+    seen = local_contrast(image)[view.covered].astype(np.float64)
+    drawn, seen = drawn - drawn.mean(), seen - seen.mean()
+    denominator = np.sqrt((drawn * drawn).sum() * (seen * seen).sum())
+    return float((drawn * seen).sum() / denominator) if denominator > 0 else -1.0
+
+
+def refine_best(starts: list[np.ndarray], points: np.ndarray, colours: np.ndarray, image: np.ndarray,
+                K: np.ndarray, rounds: int, threshold_px: float = 2.0) -> tuple[FlowRefinement, int]:
+    """`refine_pose` from every start T_cw (the estimate first, then other candidates); of those with at least one
+    kept round the one whose drawing agrees best with the query (`rendering_agreement`) wins, the earlier on a
+    tie. Returns (that refinement, its index); the first start's refinement (index 0) when none kept a round."""
+    results = [refine_pose(start, points, colours, image, K, rounds, threshold_px) for start in starts]
+    best, best_score = 0, -np.inf
+    for index, result in enumerate(results):
+        if result.rounds > 0:
+            score = rendering_agreement(result.pose, points, colours, image, K)
+            if score > best_score:
+                best, best_score = index, score
+    return results[best], best

@@ -158,10 +158,12 @@ REFINE_SEED_STRIDE = 100003  # eval.refine_searches: search j of round r is seed
 
 
 def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.ndarray, log_prob: np.ndarray,
-            K: np.ndarray, k: int, seed: int, prior_pose=None, prior_radius=None, start_at_prior=False):
+            K: np.ndarray, k: int, seed: int, prior_pose=None, prior_radius=None, start_at_prior=False,
+            starts_out: list | None = None):
     """`pose_search.search_pose` over the retrieved points (anchor frame) with eval.search_* settings:
     (pose_local f64[4, 4], score, inliers = points whose class under that pose is their most likely one, >= 1).
-    prior_radius None = eval.refine_radius (read only with a prior_pose)."""
+    prior_radius None = eval.refine_radius (read only with a prior_pose). starts_out (a list): the search refines
+    max(eval.search_refine_top, eval.flow_refine_starts) starts and appends their results to it."""
     log_prob = np.asarray(log_prob, np.float64).reshape(len(points), -1)
     groups = np.repeat(np.arange(k), len(points) // k)
     keep = np.flatnonzero(valid)
@@ -175,10 +177,14 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     prior_radius=tuple(config.eval.refine_radius) if prior_radius is None else prior_radius,
                                     smooth=bool(config.eval.search_smooth),
                                     outlier_mass=float(config.eval.search_outlier_mass),
-                                    start_at_prior=start_at_prior, refine_top=int(config.eval.search_refine_top),
+                                    start_at_prior=start_at_prior,
+                                    refine_top=int(config.eval.search_refine_top) if starts_out is None else
+                                    max(int(config.eval.search_refine_top), int(config.eval.flow_refine_starts)),
                                     min_spread_px=float(config.eval.search_min_spread_px),
                                     shortlist=int(config.eval.search_shortlist),
                                     distinct_radius=tuple(float(r) for r in config.eval.search_distinct_radius))
+    if starts_out is not None and found.starts is not None:
+        starts_out.extend(found.starts)
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
     return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)
@@ -227,7 +233,8 @@ def _agreement(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.n
 
 def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: database_lib.DatabaseArrays,
                     K: np.ndarray, reclassify: Callable | None = None,
-                    consistency_reclassify: Callable | None = None) -> tuple[np.ndarray, int]:
+                    consistency_reclassify: Callable | None = None,
+                    starts_out: list | None = None) -> tuple[np.ndarray, int]:
     """eval.pnp=likelihood on the host: `pose_search.search_pose` over the retrieved submaps' points
     (minimal samples within each submap, the score over all of them), then eval.refine_rounds rounds of
     render and compare: `reclassify(pose_local)` -> class log-probabilities of the retrieved points with
@@ -238,10 +245,14 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     and n database cameras (`start_view_poses`), each scored under its own reclassification.
     consistency_reclassify (eval.consistency_prior_scale): the self-consistency of a pose is read from this
     classification from it instead of `reclassify`'s (the view prior at another strength).
+    starts_out (a list, eval.flow_refine_starts > 0): the first search's refined starts are appended to it.
     Returns (pose_local f64[4, 4] in the anchor frame, inliers: see `_search`)."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(out.retrieved)))
     k = len(out.retrieved)
-    pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0)
+    if starts_out is not None and int(config.eval.flow_refine_starts) > 0:
+        pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0, starts_out=starts_out)
+    else:
+        pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0)
     rounds, views = int(config.eval.refine_rounds), int(config.eval.start_views)
     if reclassify is None or (rounds == 0 and views == 0):
         return pose, inliers
@@ -290,9 +301,11 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
 
 
 def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, query: Query,
-                 db: database_lib.DatabaseArrays, retrieved: np.ndarray) -> np.ndarray:
+                 db: database_lib.DatabaseArrays, retrieved: np.ndarray, others: list | None = None) -> np.ndarray:
     """eval.flow_refine_rounds: the estimate (anchor frame) refined by optical flow between the query and the
-    retrieved submaps' coloured points rendered from it (`flow_refine.refine_pose`): f64[4, 4]."""
+    retrieved submaps' coloured points rendered from it (`flow_refine.refine_pose`): f64[4, 4]. others: more
+    candidate poses (eval.flow_refine_starts), each refined too; the refined pose whose drawing agrees best
+    with the query wins (`flow_refine.refine_best`)."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(retrieved)))
     colours = np.asarray(jax.device_get(db.colours[jnp.asarray(retrieved)]), np.float32).reshape(-1, 3)
     if len(colours) != len(points):
@@ -300,9 +313,10 @@ def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, quer
                          "model.point.colour_features or view_image)")
     image = np.clip(np.round((np.asarray(query.pixels, np.float32) + 1.0) * 127.5), 0, 255).astype(np.uint8)
     keep = np.flatnonzero(valid)
-    refined = flow_refine.refine_pose(pose_local, points[keep], (colours[keep] + 1.0) * 127.5, image,
-                                      np.asarray(query.K, np.float64), int(config.eval.flow_refine_rounds),
-                                      float(config.eval.flow_refine_threshold_px))
+    refined, _ = flow_refine.refine_best([pose_local] + list(others or []), points[keep],
+                                         (colours[keep] + 1.0) * 127.5, image, np.asarray(query.K, np.float64),
+                                         int(config.eval.flow_refine_rounds),
+                                         float(config.eval.flow_refine_threshold_px))
     return refined.pose
 
 
@@ -510,6 +524,7 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
         if solver == "learned" and flow_rounds == 0:
             return out
         out = jax.device_get(out)
+        others = []  # eval.flow_refine_starts: the first pose search's refined starts
         if solver == "learned":
             pose_local, inliers = np.asarray(out.pose_local, np.float64), int(out.inliers)
         elif solver == "likelihood":
@@ -524,12 +539,12 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
                     consistency_reclassify = lambda pose: np.asarray(refine_fn(  # noqa: E731
                         consistency_params, pixels, db, retrieved, jnp.asarray(pose, jnp.float32), K32))
             pose_local, inliers = likelihood_pose(config, out, db, np.asarray(query.K), reclassify,
-                                                  consistency_reclassify)
+                                                  consistency_reclassify, starts_out=others)
         else:
             pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
                                               float(config.eval.ransac_threshold_px))
         if flow_rounds > 0:
-            pose_local = flow_refined(config, pose_local, query, db, out.retrieved)
+            pose_local = flow_refined(config, pose_local, query, db, out.retrieved, others)
         anchor = int(out.retrieved[0])
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
         success = bool(np.all(np.isfinite(pose_local)) and inliers >= MIN_SUCCESS_INLIERS)

@@ -37,6 +37,7 @@ class SearchResult(NamedTuple):
     pose: np.ndarray  # f64[4, 4] T_cw, NaN when no hypothesis could be solved
     log_likelihood: float  # of `pose` (-inf when it failed)
     hypotheses: int  # solved minimal samples
+    starts: np.ndarray | None = None  # f64[n, 4, 4]: every refined start's result (refine_top), best start first
 
 
 def _project(poses: np.ndarray, x3d: np.ndarray, K: np.ndarray, image_hw: tuple[int, int], stride: int,
@@ -231,13 +232,14 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
             break
         if not any(_near(shortlist[index], shortlist[taken], distinct_radius) for taken in starts):
             starts.append(int(index))
-    pose, best_score = None, -np.inf
+    pose, best_score, refined = None, -np.inf, []
     for index in starts:
         found, found_score = _refine(shortlist[index], float(scores[index]), x3d, log_q, table, centres, K, image_hw,
                                      stride, grid_hw, rng, seed, prior_pose, prior_radius, smooth)
+        refined.append(found)
         if found_score > best_score:
             pose, best_score = found, found_score
-    return SearchResult(pose, best_score, len(poses))
+    return SearchResult(pose, best_score, len(poses), np.stack(refined))
 
 
 def _refine(pose, best_score, x3d, log_q, table, centres, K, image_hw, stride, grid_hw, rng, seed, prior_pose,

@@ -266,7 +266,7 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
 
     seen = []
     monkeypatch.setattr(localize, "_check_inputs", lambda *args: None)
-    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query, db, retrieved: (
+    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query, db, retrieved, others=None: (
         seen.append((np.asarray(pose).copy(), np.asarray(retrieved).copy())) or refined))
     centroid = np.array([[1.0, 2.0, 3.0], [5.0, -1.0, 0.5]], np.float32)
     db = types.SimpleNamespace(centroid_hi=centroid, centroid_lo=np.zeros_like(centroid))
@@ -285,3 +285,48 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
     count = len(seen)
     out = localize.make_localize(config, params=None, solver="learned")(query, db)
     assert len(seen) == count and out.pose is solved
+    # eval.pnp=likelihood: the first search's refined starts (appended by likelihood_pose) reach flow_refined
+    config.eval.flow_refine_rounds, config.eval.flow_refine_starts = 2, 2
+    handed = []
+    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query_, db_, retrieved, others=None: (
+        handed.append([np.asarray(o).copy() for o in others]) or refined))
+    starts = [np.eye(4) * 2.0, np.eye(4) * 3.0]
+    monkeypatch.setattr(localize, "likelihood_pose", lambda *args, starts_out=None: (
+        starts_out.extend(starts) or (np.asarray(solved, np.float64), 40)))
+    out = localize.make_localize(config, params=None, solver="likelihood")(query, db)
+    assert len(handed) == 1 and len(handed[0]) == 2 and all(np.array_equal(a, b) for a, b in zip(handed[0], starts))
+    np.testing.assert_allclose(out.pose_local, refined)
+
+
+def test_rendering_agreement_is_the_correlation_of_the_drawn_pixels_and_peaks_at_the_truth(scene):
+    points, colours, image = scene
+    pose = perturbed(TRUTH, 0.1, 2.0, np.random.default_rng(11))
+    view = flow_refine.render_points(points, colours, pose, K, HW)
+    want = np.corrcoef(flow_refine.local_contrast(view.image)[view.covered].astype(float),
+                       flow_refine.local_contrast(image)[view.covered].astype(float))[0, 1]
+    got = flow_refine.rendering_agreement(pose, points, colours, image, K)
+    assert got == pytest.approx(want, abs=1e-9)
+    at_truth = flow_refine.rendering_agreement(TRUTH, points, colours, image, K)
+    assert at_truth > 0.8 and at_truth > got + 0.1, (at_truth, got)
+    assert flow_refine.rendering_agreement(np.full((4, 4), np.nan), points, colours, image, K) == -1.0
+    assert flow_refine.rendering_agreement(TRUTH, points[:10], colours[:10], image, K) == -1.0  # < MIN_COVERED
+
+
+def test_refine_best_keeps_the_refined_candidate_that_agrees_best(scene, monkeypatch):
+    points, colours, image = scene
+    rng = np.random.default_rng(12)
+    near, far = perturbed(TRUTH, 0.15, 3.0, rng), perturbed(TRUTH, 0.0, 150.0, rng)
+    result, index = flow_refine.refine_best([far, near], points, colours, image, K, rounds=3)
+    assert index == 1 and flow_refine.pose_step(result.pose, TRUTH)[1] < 0.3
+    agreement = {}  # stand-in scores: the later candidate wins only when it scores strictly higher
+    monkeypatch.setattr(flow_refine, "rendering_agreement", lambda pose, *args: agreement[round(pose[0, 3], 6)])
+    monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: flow_refine.FlowRefinement(start, 1, 0.9))
+    first, second = np.eye(4), np.eye(4)
+    second[0, 3] = 1.0
+    agreement.update({0.0: 0.5, 1.0: 0.5})
+    assert flow_refine.refine_best([first, second], points, colours, image, K, rounds=1)[1] == 0
+    agreement[1.0] = 0.6
+    assert flow_refine.refine_best([first, second], points, colours, image, K, rounds=1)[1] == 1
+    monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: flow_refine.FlowRefinement(start, 0, 0.0))
+    result, index = flow_refine.refine_best([first, second], points, colours, image, K, rounds=1)
+    assert index == 0 and result.pose is first  # no candidate kept a round: the estimate, as it was

@@ -181,6 +181,9 @@ def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch, extr
     np.testing.assert_allclose(results[0][1], single.log_likelihood, rtol=1e-12)
     assert several.log_likelihood == max(score for _, score in results) >= single.log_likelihood
     np.testing.assert_array_equal(several.pose, max(results, key=lambda r: r[1])[0])
+    # every start's result is returned, in the order refined (eval.flow_refine_starts reads them)
+    np.testing.assert_array_equal(several.starts, np.stack([found for found, _ in results]))
+    assert single.starts.shape == (1, 4, 4)
 
 
 def test_shortlist_bounds_the_starts(monkeypatch):
