@@ -19,9 +19,9 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
   the view prior at half its learned strength (`eval.view_prior_scale`), 6,000 minimal samples per
   search and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`);
 - the estimate refined by optical flow between the query and the retrieved submaps' coloured points
-  rendered from it (`eval.flow_refine_rounds`): estimates within a few degrees become precise ones; the
-  first search's eight best distinct hypotheses are refined too and the best-agreeing refined pose kept
-  (`eval.flow_refine_starts`).
+  rendered from it (`eval.flow_refine_rounds`): estimates within a few degrees become precise ones.
+  (`eval.flow_refine_starts=8` with `eval.search_shortlist=128 eval.search_distinct_radius="(1.0, 10.0)"`
+  localizes more, docs/probes.md session 14, but takes the main job past its 30 minutes.)
 The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
 did not move localization (docs/probes.md, session 7).
 """
@@ -75,11 +75,4 @@ def get_config():
     # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: on the main job's estimates of four benchmark
     # seeds, 324 queries, (1 m, 5 deg) 55 -> 108 and (0.25 m, 2 deg) 8 -> 90 in an offline measurement)
     config.eval.flow_refine_rounds = 3
-    # ... from the estimate and from the first pose search's eight best hypotheses lying (1 m, 10 deg) apart among
-    # its best 128, each refined; the refined pose whose drawing agrees best with the query is kept
-    # (flow_refine.refine_best; docs/probes.md, session 14: seeds 0 + 1, 80 against 63 of 165 queries at
-    # (1 m, 5 deg), 71 against 55 at (0.25 m, 2 deg))
-    config.eval.flow_refine_starts = 8
-    config.eval.search_shortlist = 128
-    config.eval.search_distinct_radius = (1.0, 10.0)
     return config
