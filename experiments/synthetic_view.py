@@ -72,7 +72,7 @@ def get_config():
     config.eval.search_hypotheses = 6000
     config.eval.search_outlier_mass = 1e-6
     # the estimate refined by optical flow against the retrieved submaps' coloured points rendered from it
-    # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: on the main job's estimates of four benchmark
-    # seeds, 324 queries, (1 m, 5 deg) 55 -> 108 and (0.25 m, 2 deg) 8 -> 90 in an offline measurement)
+    # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: over four benchmark seeds, 324 queries, (1 m, 5 deg)
+    # 55 -> 107 and (0.25 m, 2 deg) 8 -> 94 end to end, the model trained as before)
     config.eval.flow_refine_rounds = 3
     return config
