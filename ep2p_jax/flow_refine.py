@@ -27,6 +27,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from ep2p_jax import geometry
+
 DEPTH_WINDOW_PX = 5  # the opening's window (the depth test of step 1)
 DEPTH_SLACK = 0.03  # a point is seen when z <= opened depth * (1 + slack) + DEPTH_MARGIN_M
 DEPTH_MARGIN_M = 0.02
@@ -124,24 +126,7 @@ def local_contrast(image: np.ndarray) -> np.ndarray:
 
 def flow_at(source: np.ndarray, target: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Farneback flow from u8[H, W] `source` to `target`, bilinear at pixels uv f[V, 2]: f64[V, 2]."""
-    flow = cv2.calcOpticalFlowFarneback(source, target, None, *FARNEBACK, 0).astype(np.float64)
-    height, width = flow.shape[:2]
-    u = np.clip(np.asarray(uv, np.float64)[:, 0], 0, width - 1)
-    v = np.clip(np.asarray(uv, np.float64)[:, 1], 0, height - 1)
-    u0, v0 = np.minimum(u.astype(np.int64), width - 2), np.minimum(v.astype(np.int64), height - 2)
-    du, dv = (u - u0)[:, None], (v - v0)[:, None]
-    return ((1 - du) * (1 - dv) * flow[v0, u0] + du * (1 - dv) * flow[v0, u0 + 1]
-            + (1 - du) * dv * flow[v0 + 1, u0] + du * dv * flow[v0 + 1, u0 + 1])
-
-
-def pose_step(pose_a: np.ndarray, pose_b: np.ndarray) -> tuple[float, float]:
-    """(camera-centre distance in metres, rotation angle in degrees) between two T_cw."""
-    centre_a, centre_b = -pose_a[:3, :3].T @ pose_a[:3, 3], -pose_b[:3, :3].T @ pose_b[:3, 3]
-    relative = pose_a[:3, :3] @ pose_b[:3, :3].T
-    sine = np.linalg.norm([relative[2, 1] - relative[1, 2], relative[0, 2] - relative[2, 0],
-                           relative[1, 0] - relative[0, 1]]) / 2.0
-    angle = np.arctan2(sine, (np.trace(relative) - 1.0) / 2.0)  # exact near 0, unlike arccos
-    return float(np.linalg.norm(centre_a - centre_b)), float(np.degrees(angle))
+    return geometry.bilinear_f64(cv2.calcOpticalFlowFarneback(source, target, None, *FARNEBACK, 0), uv)
 
 
 def solve_from_flow(x3d: np.ndarray, x2d: np.ndarray, K: np.ndarray, threshold_px: float) -> tuple[np.ndarray | None, int]:
@@ -188,7 +173,7 @@ def refine_pose(pose: np.ndarray, points: np.ndarray, colours: np.ndarray, image
         found, inliers = solve_from_flow(points[view.seen], x2d, K, threshold_px)
         if found is None or inliers < MIN_INLIER_FRACTION * len(view.seen):
             break
-        metres, degrees = pose_step(found, result.pose)
+        metres, degrees = geometry.pose_errors_f64(found, result.pose)
         if metres > MAX_STEP[0] or degrees > MAX_STEP[1]:
             break
         result = FlowRefinement(found, index + 1, inliers / len(view.seen))

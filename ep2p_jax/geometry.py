@@ -195,6 +195,31 @@ def pose_in_frame_f64(pose_cw: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return pose
 
 
+def pose_errors_f64(pose_a: np.ndarray, pose_b: np.ndarray) -> tuple[float, float]:
+    """`pose_errors` of one pair on the host in float64: (camera-centre distance in metres, rotation angle in
+    degrees), the angle from atan2(sin, cos) of the relative rotation (exact near 0, where arccos is not)."""
+    pose_a, pose_b = np.asarray(pose_a, np.float64), np.asarray(pose_b, np.float64)
+    centre_a, centre_b = -pose_a[:3, :3].T @ pose_a[:3, 3], -pose_b[:3, :3].T @ pose_b[:3, 3]
+    relative = pose_a[:3, :3] @ pose_b[:3, :3].T
+    sine = np.linalg.norm([relative[2, 1] - relative[1, 2], relative[0, 2] - relative[2, 0],
+                           relative[1, 0] - relative[0, 1]]) / 2.0
+    angle = np.arctan2(sine, (np.trace(relative) - 1.0) / 2.0)
+    return float(np.linalg.norm(centre_a - centre_b)), float(np.degrees(angle))
+
+
+def bilinear_f64(array: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """array f[H, W, C] read bilinearly at pixels uv f[V, 2] (u = column, v = row), clamped to the array:
+    f64[V, C] (H, W >= 2)."""
+    array = np.asarray(array, np.float64)
+    height, width = array.shape[:2]
+    u = np.clip(np.asarray(uv, np.float64)[:, 0], 0, width - 1)
+    v = np.clip(np.asarray(uv, np.float64)[:, 1], 0, height - 1)
+    u0, v0 = np.minimum(u.astype(np.int64), width - 2), np.minimum(v.astype(np.int64), height - 2)
+    du, dv = (u - u0)[:, None], (v - v0)[:, None]
+    return ((1 - du) * (1 - dv) * array[v0, u0] + du * (1 - dv) * array[v0, u0 + 1]
+            + (1 - du) * dv * array[v0 + 1, u0] + du * dv * array[v0 + 1, u0 + 1])
+
+
 def blend_poses_f64(pose_a: np.ndarray, pose_b: np.ndarray, t: float) -> np.ndarray:
     """`blend_poses` on the host in float64, t > 1 extrapolating beyond pose_b (eval.refine_extrapolate):
     f64[4, 4]."""

@@ -249,10 +249,8 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
     Returns (pose_local f64[4, 4] in the anchor frame, inliers: see `_search`)."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(out.retrieved)))
     k = len(out.retrieved)
-    if starts_out is not None and int(config.eval.flow_refine_starts) > 0:
-        pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0, starts_out=starts_out)
-    else:
-        pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0)
+    pose, _, inliers = _search(config, points, valid, out.class_log_prob, K, k, seed=0,
+                               starts_out=starts_out if int(config.eval.flow_refine_starts) > 0 else None)
     rounds, views = int(config.eval.refine_rounds), int(config.eval.start_views)
     if reclassify is None or (rounds == 0 and views == 0):
         return pose, inliers

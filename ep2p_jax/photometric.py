@@ -15,6 +15,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ep2p_jax import geometry
+
 MIN_POINTS = 50  # visible points below which a camera scores -1 (a correlation over a handful is noise)
 CELL_PX = 4  # depth-buffer cell (pixels)
 DEPTH_SLACK = 0.05  # a point is visible when its depth is within this fraction (+ 5 cm) of its cell's nearest
@@ -44,13 +46,7 @@ class Scene(NamedTuple):
 
     def sample(self, uv: np.ndarray) -> np.ndarray:
         """The image bilinearly at pixels uv f64[V, 2] (inside the image) -> f64[V, 3]."""
-        height, width = self.image.shape[:2]
-        u0 = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, width - 2)
-        v0 = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, height - 2)
-        du, dv = (uv[:, 0] - u0)[:, None], (uv[:, 1] - v0)[:, None]
-        image = self.image
-        return ((1 - du) * (1 - dv) * image[v0, u0] + du * (1 - dv) * image[v0, u0 + 1]
-                + (1 - du) * dv * image[v0 + 1, u0] + du * dv * image[v0 + 1, u0 + 1])
+        return geometry.bilinear_f64(self.image, uv)
 
     def score(self, pose: np.ndarray) -> float:
         """The mean over channels of the correlation of the visible points' colours with the image's."""

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ep2p_jax import database, flow_refine, geometry, localize
+from ep2p_jax import database, flow_refine, geometry, localize, photometric
 from _box_scene import BoxScene, look_at_pose
 
 ROOM = BoxScene((0.0, 0.0, 0.0), (8.0, 6.0, 3.0), (((4.5, 2.4, 0.0), (5.3, 3.2, 2.2)),))
@@ -37,17 +37,6 @@ def render(pose: np.ndarray) -> np.ndarray:
     return np.clip(np.round(colour_field(world) * GAIN + OFFSET), 0, 255).astype(np.uint8).reshape(*HW, 3)
 
 
-def perturbed(pose: np.ndarray, metres: float, degrees: float, rng) -> np.ndarray:
-    """`pose` with its centre moved by `metres` and turned by `degrees`, in random directions."""
-    axis, direction = rng.normal(size=3), rng.normal(size=3)
-    turn = cv2.Rodrigues(np.deg2rad(degrees) * axis / np.linalg.norm(axis))[0]
-    centre = -pose[:3, :3].T @ pose[:3, 3] + metres * direction / np.linalg.norm(direction)
-    out = np.eye(4)
-    out[:3, :3] = turn @ pose[:3, :3]
-    out[:3, 3] = -out[:3, :3] @ centre
-    return out
-
-
 @pytest.fixture(scope="module")
 def scene():
     points = ROOM.sample_surface(400.0, np.random.default_rng(0))
@@ -56,7 +45,7 @@ def scene():
 
 def test_render_points_follows_the_depth_test_and_draws_the_nearest_point(scene):
     points, colours, _ = scene
-    pose = perturbed(TRUTH, 0.2, 3.0, np.random.default_rng(1))
+    pose = photometric.perturbed(TRUTH, 0.2, 3.0, np.random.default_rng(1))
     got = flow_refine.render_points(points, colours, pose, K, HW)
     # brute force: per pixel the nearest depth, the opening by explicit windows, the test per point
     camera = points @ pose[:3, :3].T + pose[:3, 3]
@@ -132,30 +121,29 @@ def test_flow_at_interpolates_the_flow_field_bilinearly(monkeypatch):
 def test_solve_from_flow_recovers_the_pose_through_outliers():
     rng = np.random.default_rng(4)
     x3d = rng.uniform([-3, -2, 3], [3, 2, 9], (400, 3))
-    pose = perturbed(np.eye(4), 0.5, 10.0, rng)
+    pose = photometric.perturbed(np.eye(4), 0.5, 10.0, rng)
     uv, _ = (np.asarray(a, np.float64) for a in geometry.project(x3d, pose, K))
     uv[:120] = rng.uniform(0, 127, (120, 2))  # 30 % gross outliers
     found, inliers = flow_refine.solve_from_flow(x3d, uv, K, 2.0)
-    metres, degrees = flow_refine.pose_step(found, pose)
+    metres, degrees = geometry.pose_errors_f64(found, pose)
     assert metres < 1e-4 and degrees < 1e-3 and 275 <= inliers <= 285
     cv2.setRNGSeed(123)  # OpenCV's RANSAC keeps its own generator: the same input, the same answer
     again = flow_refine.solve_from_flow(x3d, uv, K, 2.0)
     np.testing.assert_array_equal(again[0], found)
     assert again[1] == inliers
     assert flow_refine.solve_from_flow(x3d[:5], uv[:5], K, 2.0) == (None, 0)
-    assert flow_refine.pose_step(pose, pose) == pytest.approx((0.0, 0.0), abs=1e-5)
+    assert geometry.pose_errors_f64(pose, pose) == pytest.approx((0.0, 0.0), abs=1e-5)
 
 
 def test_refine_pose_converges_on_a_lit_room_and_leaves_what_it_cannot_refine(scene):
     points, colours, image = scene
     rng = np.random.default_rng(5)
     for metres, degrees in ((0.15, 3.0), (0.3, 4.0)):
-        start = perturbed(TRUTH, metres, degrees, rng)
+        start = photometric.perturbed(TRUTH, metres, degrees, rng)
         out = flow_refine.refine_pose(start, points, colours, image, K, rounds=3)
-        error = flow_refine.pose_step(out.pose, TRUTH)
+        error = geometry.pose_errors_f64(out.pose, TRUTH)
         assert out.rounds >= 2 and out.inlier_fraction > 0.5 and error[0] < 0.04 and error[1] < 0.3, (out, error)
-    start = perturbed(TRUTH, 0.15, 3.0, rng)
-    assert flow_refine.refine_pose(start, points, colours, image, K, rounds=0).pose is not None
+    start = photometric.perturbed(TRUTH, 0.15, 3.0, rng)
     np.testing.assert_array_equal(flow_refine.refine_pose(start, points, colours, image, K, rounds=0).pose, start)
     failed = np.full((4, 4), np.nan)
     out = flow_refine.refine_pose(failed, points, colours, image, K, rounds=3)
@@ -194,7 +182,7 @@ def test_localize_refines_the_anchor_frame_estimate_on_the_retrieved_points(scen
         jnp.zeros((2, 0, 1), jnp.float16), jnp.zeros((2, 0, 2), jnp.float32), jnp.asarray(rgb))
     retrieved = np.array([1, 0])
     anchor = centroids[1]
-    start_world = perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(7))
+    start_world = photometric.perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(7))
     start_local = geometry.pose_in_frame_f64(start_world, anchor)
     query = localize.Query(jnp.asarray(image / 127.5 - 1.0, jnp.float32), jnp.asarray(K, jnp.float32))
     got = localize.flow_refined(config, start_local, query, db, retrieved)
@@ -204,7 +192,7 @@ def test_localize_refines_the_anchor_frame_estimate_on_the_retrieved_points(scen
     stored = (np.concatenate([rgb[1][valid[1]], rgb[0][valid[0]]]).astype(np.float32) + 1.0) * 127.5  # f16 colours
     want = flow_refine.refine_pose(start_local, gathered, stored, image, K, rounds=2).pose
     np.testing.assert_allclose(got, want, atol=1e-6)
-    error = flow_refine.pose_step(geometry.pose_in_frame_f64(got, -anchor), TRUTH)
+    error = geometry.pose_errors_f64(geometry.pose_in_frame_f64(got, -anchor), TRUTH)
     assert error[0] < 0.03 and error[1] < 0.5, error
     no_colours = db._replace(colours=jnp.zeros((2, 0, 3), jnp.float16))
     with pytest.raises(ValueError, match="model.point.colour_features"):
@@ -215,7 +203,7 @@ def test_refine_pose_keeps_no_round_that_fails_its_tests(scene, monkeypatch):
     """A round's pose is dropped (and the refinement stops) when RANSAC keeps too few of the seen points or
     the step is beyond MAX_STEP; the rounds before it stay."""
     points, colours, image = scene
-    start = perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(9))
+    start = photometric.perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(9))
     calls = []
     real = flow_refine.solve_from_flow
 
@@ -224,10 +212,10 @@ def test_refine_pose_keeps_no_round_that_fails_its_tests(scene, monkeypatch):
         found, inliers = real(x3d, x2d, K_, threshold_px)
         return answers[len(calls) - 1](found, inliers, len(x3d))
 
-    too_far = lambda found, inliers, n: (perturbed(found, 2.0, 0.0, np.random.default_rng(0)), n)  # noqa: E731
+    too_far = lambda found, inliers, n: (photometric.perturbed(found, 2.0, 0.0, np.random.default_rng(0)), n)  # noqa: E731
     too_few = lambda found, inliers, n: (found, int(0.19 * n))  # noqa: E731
     as_is = lambda found, inliers, n: (found, inliers)  # noqa: E731
-    turned = lambda found, inliers, n: (perturbed(found, 0.0, 25.0, np.random.default_rng(0)), n)  # noqa: E731
+    turned = lambda found, inliers, n: (photometric.perturbed(found, 0.0, 25.0, np.random.default_rng(0)), n)  # noqa: E731
     for answers, kept in (((too_far,), 0), ((too_few,), 0), ((turned,), 0), ((as_is, too_few, as_is), 1),
                           ((as_is, as_is, too_far), 2)):
         calls.clear()
@@ -238,9 +226,9 @@ def test_refine_pose_keeps_no_round_that_fails_its_tests(scene, monkeypatch):
         if kept == 0:
             np.testing.assert_array_equal(out.pose, start)
     monkeypatch.setattr(flow_refine, "solve_from_flow", real)
-    far = perturbed(TRUTH, 0.0, 150.0, np.random.default_rng(10))  # looking at walls whose texture it was not given
+    far = photometric.perturbed(TRUTH, 0.0, 150.0, np.random.default_rng(10))  # looking at walls whose texture it was not given
     out = flow_refine.refine_pose(far, points, colours, image, K, rounds=3)
-    assert out.rounds == 0 or flow_refine.pose_step(out.pose, far)[1] <= 3 * flow_refine.MAX_STEP[1], out
+    assert out.rounds == 0 or geometry.pose_errors_f64(out.pose, far)[1] <= 3 * flow_refine.MAX_STEP[1], out
 
 
 def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_test(monkeypatch):
@@ -300,7 +288,7 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
 
 def test_rendering_agreement_is_the_correlation_of_the_drawn_pixels_and_peaks_at_the_truth(scene):
     points, colours, image = scene
-    pose = perturbed(TRUTH, 0.1, 2.0, np.random.default_rng(11))
+    pose = photometric.perturbed(TRUTH, 0.1, 2.0, np.random.default_rng(11))
     view = flow_refine.render_points(points, colours, pose, K, HW)
     want = np.corrcoef(flow_refine.local_contrast(view.image)[view.covered].astype(float),
                        flow_refine.local_contrast(image)[view.covered].astype(float))[0, 1]
@@ -315,9 +303,9 @@ def test_rendering_agreement_is_the_correlation_of_the_drawn_pixels_and_peaks_at
 def test_refine_best_keeps_the_refined_candidate_that_agrees_best(scene, monkeypatch):
     points, colours, image = scene
     rng = np.random.default_rng(12)
-    near, far = perturbed(TRUTH, 0.15, 3.0, rng), perturbed(TRUTH, 0.0, 150.0, rng)
+    near, far = photometric.perturbed(TRUTH, 0.15, 3.0, rng), photometric.perturbed(TRUTH, 0.0, 150.0, rng)
     result, index = flow_refine.refine_best([far, near], points, colours, image, K, rounds=3)
-    assert index == 1 and flow_refine.pose_step(result.pose, TRUTH)[1] < 0.3
+    assert index == 1 and geometry.pose_errors_f64(result.pose, TRUTH)[1] < 0.3
     agreement = {}  # stand-in scores: the later candidate wins only when it scores strictly higher
     monkeypatch.setattr(flow_refine, "rendering_agreement", lambda pose, *args: agreement[round(pose[0, 3], 6)])
     monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: flow_refine.FlowRefinement(start, 1, 0.9))

@@ -92,7 +92,8 @@ def test_refine_searches_keep_the_most_self_consistent_search_of_each_round(monk
                      2: 4.0, 2 + localize.REFINE_SEED_STRIDE: 5.0, 2 + 2 * localize.REFINE_SEED_STRIDE: np.nan}
     seeds, priors, radii = [], [], []
 
-    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False,
+               starts_out=None):
         seeds.append(seed)
         priors.append(None if prior_pose is None else float(prior_pose[0, 3]))
         if prior_pose is not None:
@@ -186,7 +187,8 @@ def test_start_views_start_the_rounds_from_the_most_self_consistent_camera(monke
     searched_from = []
     search_result = {"x": 0.0}
 
-    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False,
+               starts_out=None):
         if prior_pose is None:
             x = search_result["x"]
             return pose_at(x), 0.0, 1 if np.isfinite(x) else 0
@@ -253,7 +255,8 @@ def test_consistency_reclassify_scores_the_rounds_while_the_search_reads_the_rou
     found_by_seed = {1: 1.0, 1 + localize.REFINE_SEED_STRIDE: 2.0}
     searched_with = []
 
-    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False,
+               starts_out=None):
         searched_with.append(float(np.ravel(log_prob)[0]))
         return _pose_at(0.0 if prior_pose is None else found_by_seed[seed]), 0.0, 1
 
@@ -297,7 +300,8 @@ def test_refine_extrapolate_adds_the_camera_beyond_each_search_result(monkeypatc
     scores = {0.0: 0.0, 1.0: 1.0, 2.0: 5.0}
     reclassified = []
 
-    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False):
+    def search(config, points, valid, log_prob, K, k, seed, prior_pose=None, prior_radius=None, start_at_prior=False,
+               starts_out=None):
         return _pose_at(0.0 if prior_pose is None else 1.0), 0.0, 1
 
     def reclassify(pose):
