@@ -206,8 +206,12 @@ def validate(config: ml_collections.ConfigDict) -> None:
                                                         and config.eval.pnp == "likelihood"),
          "eval.flow_refine_starts", "0 unless eval.flow_refine_rounds > 0 and eval.pnp = 'likelihood' (the starts "
          "are the pose search's, refined by the flow)")
-    need(int(config.eval.flow_refine_starts) <= int(config.eval.search_shortlist), "eval.flow_refine_starts",
-         "at most eval.search_shortlist (the starts are chosen among the shortlist)")
+    need(int(config.eval.flow_refine_shortlist) >= 0, "eval.flow_refine_shortlist",
+         "an integer >= 0 (0 = eval.search_shortlist)")
+    need(int(config.eval.flow_refine_starts) <= (int(config.eval.flow_refine_shortlist)
+                                                 or int(config.eval.search_shortlist)), "eval.flow_refine_starts",
+         "at most the first search's shortlist (eval.flow_refine_shortlist, or eval.search_shortlist when that is 0: "
+         "the starts are chosen among it)")
     point = config.model.point
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
     need(int(point.view_cross_layers) == 0 or point.view_image, "model.point.view_cross_layers",
@@ -411,6 +415,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # refinement; the refined candidate whose drawing agrees best with the query wins
     # (flow_refine.refine_best); 0 = the estimate only
     config.eval.flow_refine_starts = 0
+    # eval.flow_refine_starts > 0: > 0 = the first search's shortlist (among which its starts are chosen), the
+    # rounds' searches keeping eval.search_shortlist; 0 = eval.search_shortlist for every search
+    config.eval.flow_refine_shortlist = 0
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

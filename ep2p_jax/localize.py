@@ -163,7 +163,8 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
     """`pose_search.search_pose` over the retrieved points (anchor frame) with eval.search_* settings:
     (pose_local f64[4, 4], score, inliers = points whose class under that pose is their most likely one, >= 1).
     prior_radius None = eval.refine_radius (read only with a prior_pose). starts_out (a list): the search refines
-    max(eval.search_refine_top, eval.flow_refine_starts) starts and appends their results to it."""
+    max(eval.search_refine_top, eval.flow_refine_starts) starts among its `_shortlist` and appends their results
+    to it."""
     log_prob = np.asarray(log_prob, np.float64).reshape(len(points), -1)
     groups = np.repeat(np.arange(k), len(points) // k)
     keep = np.flatnonzero(valid)
@@ -181,13 +182,20 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     refine_top=int(config.eval.search_refine_top) if starts_out is None else
                                     max(int(config.eval.search_refine_top), int(config.eval.flow_refine_starts)),
                                     min_spread_px=float(config.eval.search_min_spread_px),
-                                    shortlist=int(config.eval.search_shortlist),
+                                    shortlist=_shortlist(config, starts_out is not None),
                                     distinct_radius=tuple(float(r) for r in config.eval.search_distinct_radius))
     if starts_out is not None and found.starts is not None:
         starts_out.extend(found.starts)
     if not np.all(np.isfinite(found.pose)):
         return found.pose, -np.inf, 0
     return found.pose, found.log_likelihood, _agreement(config, found.pose, points, valid, log_prob, K)
+
+
+def _shortlist(config: ml_collections.ConfigDict, first_with_starts: bool) -> int:
+    """The search's shortlist: eval.flow_refine_shortlist for the first search when it hands its starts to the flow
+    refinement (eval.flow_refine_starts) and that key is > 0, else eval.search_shortlist (the rounds' searches)."""
+    wider = int(config.eval.flow_refine_shortlist)
+    return wider if first_with_starts and wider > 0 else int(config.eval.search_shortlist)
 
 
 def _self_score(config: ml_collections.ConfigDict, pose: np.ndarray, points: np.ndarray, valid: np.ndarray,

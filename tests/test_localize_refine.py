@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ep2p_jax import database, geometry, localize
+from ep2p_jax import database, geometry, localize, pose_search
 from ep2p_jax.models import configs
 from ep2p_jax.models.ep2p import EP2PLoc
 
@@ -322,3 +322,36 @@ def test_refine_extrapolate_adds_the_camera_beyond_each_search_result(monkeypatc
     reclassified.clear()
     pose, inliers = localize.likelihood_pose(config, out, None, np.eye(3), reclassify)
     assert abs(float(pose[0, 3]) - 2.0) < 1e-9 and inliers == 7 and reclassified == [0.0, 1.0, 2.0]
+
+
+def test_flow_refine_shortlist_widens_the_first_search_only(monkeypatch):
+    """eval.flow_refine_shortlist: the first search, whose starts go to the flow refinement, shortlists that many
+    hypotheses and refines eval.flow_refine_starts of them; the rounds' searches keep eval.search_shortlist and
+    eval.search_refine_top. With the key at 0, or without starts to hand over, every search uses
+    eval.search_shortlist."""
+    config = _tiny_with_eval(refine_rounds=2, refine_searches=1, flow_refine_rounds=2, flow_refine_starts=3,
+                             flow_refine_shortlist=96, search_shortlist=8, search_refine_top=1)
+    calls = []  # (shortlist, refine_top, searched from a prior) of every pose_search.search_pose call
+
+    def search_pose(*args, shortlist, refine_top, prior_pose=None, **kwargs):
+        calls.append((shortlist, refine_top, prior_pose is not None))
+        return pose_search.SearchResult(_pose_at(float(len(calls))), 0.0, 1, np.stack([_pose_at(0.5)] * refine_top))
+
+    monkeypatch.setattr(pose_search, "search_pose", search_pose)
+    monkeypatch.setattr(localize, "_GATHER", lambda db, retrieved: (np.zeros((4, 3)), np.ones(4, bool), None))
+    monkeypatch.setattr(localize, "_self_score", lambda config, pose, *rest: float(pose[0, 3]))
+    monkeypatch.setattr(localize, "_agreement", lambda *args: 1)
+    grid = EP2PLoc(config.model).patch_grid(tuple(config.model.image_hw))
+    out = localize.LocalizeOutput(*([None] * len(localize.LocalizeOutput._fields)))._replace(
+        retrieved=np.array([0]), class_log_prob=np.zeros((1, 4, int(np.prod(grid)) + 1)))
+    starts = []
+    localize.likelihood_pose(config, out, None, np.eye(3), lambda p: np.zeros((1, 4, int(np.prod(grid)) + 1)),
+                             starts_out=starts)
+    assert calls == [(96, 3, False), (8, 1, True), (8, 1, True)] and len(starts) == 3
+    for shortlist, refined_starts in ((0, 3), (96, 0)):
+        calls.clear()
+        with config.unlocked():
+            config.eval.flow_refine_shortlist, config.eval.flow_refine_starts = shortlist, refined_starts
+        localize.likelihood_pose(config, out, None, np.eye(3), lambda p: np.zeros((1, 4, int(np.prod(grid)) + 1)),
+                                 starts_out=[])
+        assert [c[0] for c in calls] == [8, 8, 8], (shortlist, refined_starts, calls)
