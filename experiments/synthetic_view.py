@@ -14,14 +14,15 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
   factorised visibility loss and head (`loss.patch_loss`, `heads.visibility_hidden`);
 - 16 x 16 patches of 8 px (two Swin stages) instead of 8 x 8 of 16 px, with the cheaper step that
   pays for them (one FPT block per level, a 3^3 first kernel, classifier hidden width 16);
-- localization by the pose search over the patch distributions with render-and-compare rounds
-  (`eval.pnp=likelihood`, `eval.refine_rounds`), the only solver these distributions localize with,
-  the view prior at half its learned strength (`eval.view_prior_scale`), 6,000 minimal samples per
-  search and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`);
-- the estimate refined by optical flow between the query and the retrieved submaps' coloured points
-  rendered from it (`eval.flow_refine_rounds`): estimates within a few degrees become precise ones.
-  (`eval.flow_refine_starts=8` with `eval.search_shortlist=128 eval.search_distinct_radius="(1.0, 10.0)"`
-  localizes more, docs/probes.md session 14, but takes the main job past its 30 minutes.)
+- localization by the pose search over the patch distributions (`eval.pnp=likelihood`), the only solver
+  these distributions localize with, the view prior at half its learned strength (`eval.view_prior_scale`),
+  6,000 minimal samples and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`);
+- the search's estimate and its 8 best distinct hypotheses (`eval.flow_refine_starts`, among 128:
+  `eval.flow_refine_shortlist`, (1 m, 10 deg) apart: `eval.search_distinct_radius`) refined by optical flow
+  between the query and the retrieved submaps' coloured points rendered from each (`eval.flow_refine_rounds`),
+  the refined pose whose drawing agrees best with the query kept: estimates within a few degrees become
+  precise ones. The render-and-compare rounds (`eval.refine_rounds`) are off: with these candidates they
+  changed no result and cost half the time (docs/probes.md, session 15).
 The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
 did not move localization (docs/probes.md, session 7).
 """
@@ -60,8 +61,6 @@ def get_config():
     config.train.learning_rate = 1e-3
 
     config.eval.pnp = "likelihood"
-    config.eval.refine_rounds = 2
-    config.eval.refine_searches = 1
     # the view prior at half its learned strength when localizing: the classification from a camera then
     # leans less on that camera and the rounds move toward the truth (docs/probes.md, session 9: 31 against
     # 22 of 261 queries at (1 m, 5 deg) over three seeds)
@@ -75,4 +74,10 @@ def get_config():
     # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: over four benchmark seeds, 324 queries, (1 m, 5 deg)
     # 55 -> 107 and (0.25 m, 2 deg) 8 -> 94 end to end, the model trained as before)
     config.eval.flow_refine_rounds = 3
+    # the first search's 8 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate, the
+    # refined pose whose drawing agrees best with the query kept, and no render-and-compare rounds (docs/probes.md,
+    # session 15: seeds 0-2 39 / 40 / 33 against 31 / 32 / 26 queries at (1 m, 5 deg), a second faster per query)
+    config.eval.flow_refine_starts = 8
+    config.eval.flow_refine_shortlist = 128
+    config.eval.search_distinct_radius = (1.0, 10.0)
     return config

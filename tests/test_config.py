@@ -111,8 +111,9 @@ def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
         "model.heads.visibility_hidden", "model.heads.classifier_hidden",
         "model.image.depths", "model.image.num_heads", "model.image.window",
         "loss.patch_loss", "loss.render_pose_blend", "loss.pixel_start_step", "loss.kl_start_step",
-        "train.learning_rate", "eval.pnp", "eval.refine_rounds", "eval.view_prior_scale",
-        "eval.search_hypotheses", "eval.search_outlier_mass", "eval.flow_refine_rounds"}
+        "train.learning_rate", "eval.pnp", "eval.view_prior_scale",
+        "eval.search_hypotheses", "eval.search_outlier_mass", "eval.flow_refine_rounds", "eval.flow_refine_starts",
+        "eval.flow_refine_shortlist", "eval.search_distinct_radius"}
     assert view["data"]["synthetic_preset"] == "textured" and view["eval"]["pnp"] == "likelihood"
     from ep2p_jax.models.ep2p import EP2PLoc
 
