@@ -22,7 +22,7 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
   between the query and the retrieved submaps' coloured points rendered from each (`eval.flow_refine_rounds`),
   the refined pose whose drawing agrees best with the query kept: estimates within a few degrees become
   precise ones. The render-and-compare rounds (`eval.refine_rounds`) are off: with these candidates they
-  changed no result and cost half the time (docs/probes.md, session 15).
+  moved a query or two per seed, either way, at a third of the localizer's time (docs/probes.md, session 15).
 The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
 did not move localization (docs/probes.md, session 7).
 """
@@ -76,7 +76,7 @@ def get_config():
     config.eval.flow_refine_rounds = 3
     # the first search's 8 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate, the
     # refined pose whose drawing agrees best with the query kept, and no render-and-compare rounds (docs/probes.md,
-    # session 15: seeds 0-2 39 / 40 / 33 against 31 / 32 / 26 queries at (1 m, 5 deg), a second faster per query)
+    # session 15: seeds 0-2 39 / 40 / 33 against 31 / 32 / 26 queries at (1 m, 5 deg), the model trained as before)
     config.eval.flow_refine_starts = 8
     config.eval.flow_refine_shortlist = 128
     config.eval.search_distinct_radius = (1.0, 10.0)
