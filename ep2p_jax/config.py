@@ -206,6 +206,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
                                                         and config.eval.pnp == "likelihood"),
          "eval.flow_refine_starts", "0 unless eval.flow_refine_rounds > 0 and eval.pnp = 'likelihood' (the starts "
          "are the pose search's, refined by the flow)")
+    need(int(config.eval.flow_refine_start_rounds) >= -1, "eval.flow_refine_start_rounds",
+         "an integer >= -1 (-1 = every start refined fully)")
     need(int(config.eval.flow_refine_shortlist) >= 0, "eval.flow_refine_shortlist",
          "an integer >= 0 (0 = eval.search_shortlist)")
     need(int(config.eval.flow_refine_starts) <= (int(config.eval.flow_refine_shortlist)
@@ -418,6 +420,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # eval.flow_refine_starts > 0: > 0 = the first search's shortlist (among which its starts are chosen), the
     # rounds' searches keeping eval.search_shortlist; 0 = eval.search_shortlist for every search
     config.eval.flow_refine_shortlist = 0
+    # eval.flow_refine_starts > 0: >= 0 = the first search's starts other than its best refined by only this many
+    # guided rounds and no hill climbing (pose_search.search_pose's other_start_rounds: the flow aligns them
+    # finely); -1 = each as the best one
+    config.eval.flow_refine_start_rounds = -1
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

@@ -183,7 +183,9 @@ def _search(config: ml_collections.ConfigDict, points: np.ndarray, valid: np.nda
                                     max(int(config.eval.search_refine_top), int(config.eval.flow_refine_starts)),
                                     min_spread_px=float(config.eval.search_min_spread_px),
                                     shortlist=_shortlist(config, starts_out is not None),
-                                    distinct_radius=tuple(float(r) for r in config.eval.search_distinct_radius))
+                                    distinct_radius=tuple(float(r) for r in config.eval.search_distinct_radius),
+                                    other_start_rounds=-1 if starts_out is None else
+                                    int(config.eval.flow_refine_start_rounds))
     if starts_out is not None and found.starts is not None:
         starts_out.extend(found.starts)
     if not np.all(np.isfinite(found.pose)):

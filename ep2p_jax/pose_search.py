@@ -165,7 +165,8 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
                 groups: np.ndarray | None = None, score: str = "likelihood", prior_pose: np.ndarray | None = None,
                 prior_radius: tuple[float, float] = (3.0, 45.0), smooth: bool = False,
                 start_at_prior: bool = False, refine_top: int = 1, min_spread_px: float = 0.0,
-                shortlist: int = SHORTLIST, distinct_radius: tuple[float, float] = DISTINCT_RADIUS) -> SearchResult:
+                shortlist: int = SHORTLIST, distinct_radius: tuple[float, float] = DISTINCT_RADIUS,
+                other_start_rounds: int = -1) -> SearchResult:
     """The most likely pose T_cw of a camera K f[3, 3] given the points f[N, 3] and their class
     log-probabilities log_q f[N, 1 + P] (see the module docstring). `candidates`: the points with the
     most probable best patch, from which minimal samples are drawn (weighted by that probability).
@@ -180,7 +181,9 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
     best refine_top of the `shortlist` best hypotheses that lie distinct_radius (m, deg) apart (locally
     optimised RANSAC), and the best result is kept. min_spread_px > 0: a minimal sample whose patch
     centres lie closer than this (any pair) is drawn again, up to SPREAD_TRIES times (crowded samples give
-    ill-conditioned poses)."""
+    ill-conditioned poses). other_start_rounds >= 0: every start but the best is refined by only its first
+    that-many guided rounds (GUIDED_SIGMAS_PX) and no hill climbing (cheap candidates for a later refinement);
+    -1: every start as the best one."""
     x3d = np.ascontiguousarray(x3d, np.float64)
     log_q = np.asarray(log_q, np.float64)
     table = score_table(log_q, score, outlier_mass)
@@ -233,9 +236,10 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
         if not any(_near(shortlist[index], shortlist[taken], distinct_radius) for taken in starts):
             starts.append(int(index))
     pose, best_score, refined = None, -np.inf, []
-    for index in starts:
+    for rank, index in enumerate(starts):
+        rounds = None if rank == 0 or other_start_rounds < 0 else int(other_start_rounds)
         found, found_score = _refine(shortlist[index], float(scores[index]), x3d, log_q, table, centres, K, image_hw,
-                                     stride, grid_hw, rng, seed, prior_pose, prior_radius, smooth)
+                                     stride, grid_hw, rng, seed, prior_pose, prior_radius, smooth, rounds)
         refined.append(found)
         if found_score > best_score:
             pose, best_score = found, found_score
@@ -243,10 +247,11 @@ def search_pose(x3d: np.ndarray, log_q: np.ndarray, K: np.ndarray, image_hw: tup
 
 
 def _refine(pose, best_score, x3d, log_q, table, centres, K, image_hw, stride, grid_hw, rng, seed, prior_pose,
-            prior_radius, smooth):
-    """Rounds of guided matching and re-solving from `pose` (module docstring), then hill climbing: (pose, score)."""
+            prior_radius, smooth, rounds=None):
+    """Rounds of guided matching and re-solving from `pose` (module docstring), then hill climbing: (pose, score).
+    rounds: None = every guided round, then the hill climbing; k = the first k guided rounds only."""
     log_patch = log_q[:, 1:]
-    for round_index, sigma in enumerate(GUIDED_SIGMAS_PX):
+    for round_index, sigma in enumerate(GUIDED_SIGMAS_PX if rounds is None else GUIDED_SIGMAS_PX[:rounds]):
         cam = x3d @ pose[:3, :3].T + pose[:3, 3]
         z = cam[:, 2]
         uv = np.where(z[:, None] > 1e-3, (cam[:, :2] / np.where(z > 1e-3, z, 1.0)[:, None]) * K[[0, 1], [0, 1]]
@@ -265,6 +270,8 @@ def _refine(pose, best_score, x3d, log_q, table, centres, K, image_hw, stride, g
         candidate_score = float(pose_scores(candidate[None], x3d, table, K, image_hw, stride, grid_hw)[0])
         if candidate_score > best_score:
             pose, best_score = candidate, candidate_score
+    if rounds is not None:
+        return pose, best_score
     scorer = smooth_pose_scores if smooth else pose_scores
     if smooth:
         best_score = float(scorer(pose[None], x3d, table, K, image_hw, stride, grid_hw)[0])

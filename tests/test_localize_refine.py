@@ -326,15 +326,19 @@ def test_refine_extrapolate_adds_the_camera_beyond_each_search_result(monkeypatc
 
 def test_flow_refine_shortlist_widens_the_first_search_only(monkeypatch):
     """eval.flow_refine_shortlist: the first search, whose starts go to the flow refinement, shortlists that many
-    hypotheses and refines eval.flow_refine_starts of them; the rounds' searches keep eval.search_shortlist and
-    eval.search_refine_top. With the key at 0, or without starts to hand over, every search uses
+    hypotheses and refines eval.flow_refine_starts of them (the others than its best by
+    eval.flow_refine_start_rounds guided rounds); the rounds' searches keep eval.search_shortlist and
+    eval.search_refine_top, every start refined fully. With the key at 0, or without starts to hand over, every search uses
     eval.search_shortlist."""
     config = _tiny_with_eval(refine_rounds=2, refine_searches=1, flow_refine_rounds=2, flow_refine_starts=3,
-                             flow_refine_shortlist=96, search_shortlist=8, search_refine_top=1)
+                             flow_refine_shortlist=96, search_shortlist=8, search_refine_top=1,
+                             flow_refine_start_rounds=2)
     calls = []  # (shortlist, refine_top, searched from a prior) of every pose_search.search_pose call
+    light = []  # their other_start_rounds (eval.flow_refine_start_rounds for the first search only)
 
-    def search_pose(*args, shortlist, refine_top, prior_pose=None, **kwargs):
+    def search_pose(*args, shortlist, refine_top, other_start_rounds, prior_pose=None, **kwargs):
         calls.append((shortlist, refine_top, prior_pose is not None))
+        light.append(other_start_rounds)
         return pose_search.SearchResult(_pose_at(float(len(calls))), 0.0, 1, np.stack([_pose_at(0.5)] * refine_top))
 
     monkeypatch.setattr(pose_search, "search_pose", search_pose)
@@ -348,6 +352,7 @@ def test_flow_refine_shortlist_widens_the_first_search_only(monkeypatch):
     localize.likelihood_pose(config, out, None, np.eye(3), lambda p: np.zeros((1, 4, int(np.prod(grid)) + 1)),
                              starts_out=starts)
     assert calls == [(96, 3, False), (8, 1, True), (8, 1, True)] and len(starts) == 3
+    assert light == [2, -1, -1]
     for shortlist, refined_starts in ((0, 3), (96, 0)):
         calls.clear()
         with config.unlocked():

@@ -186,6 +186,35 @@ def test_refine_top_refines_distinct_starts_and_keeps_the_best(monkeypatch, extr
     assert single.starts.shape == (1, 4, 4)
 
 
+def test_other_start_rounds_refines_the_other_starts_lightly(monkeypatch):
+    """other_start_rounds = k >= 0 (eval.flow_refine_start_rounds): the best start is refined as always, every
+    other start by its first k guided rounds only (no hill climbing): k = 0 returns those starts as they were."""
+    world, pose = _scene(2)
+    log_q = _noisy_log_q(_class_loop(world, pose), 0.25, 2)
+    full = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0, refine_top=4)
+    refine = pose_search._refine
+    for k in (0, 2):
+        calls = []
+
+        def recording_refine(start, score, *args):
+            calls.append((start, score, args))
+            return refine(start, score, *args)
+
+        monkeypatch.setattr(pose_search, "_refine", recording_refine)
+        light = pose_search.search_pose(world, log_q, K, IMAGE_HW, STRIDE, GRID_HW, hypotheses=300, seed=0,
+                                        refine_top=4, other_start_rounds=k)
+        monkeypatch.setattr(pose_search, "_refine", refine)
+        assert len(calls) == 4 and calls[0][2][-1] is None and all(c[2][-1] == k for c in calls[1:])
+        np.testing.assert_array_equal(light.starts[0], full.starts[0])  # the best start: refined fully, as before
+        for (start, score, args), found in zip(calls[1:], light.starts[1:]):
+            if k == 0:
+                np.testing.assert_array_equal(found, start)
+            else:  # the first k guided rounds alone, from the same start
+                with_rounds = refine(start, score, *args[:-1], k)
+                np.testing.assert_array_equal(found, with_rounds[0])
+                assert with_rounds[1] >= score
+
+
 def test_shortlist_bounds_the_starts(monkeypatch):
     """search_pose's `shortlist`: the refined starts are chosen among that many hypotheses, so a shortlist
     of 2 gives 2 starts however many are asked for (with no distance between starts required)."""
