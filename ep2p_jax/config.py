@@ -202,10 +202,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "the database then holds no point colours to render)")
     need(float(config.eval.flow_refine_threshold_px) > 0, "eval.flow_refine_threshold_px", "> 0 pixels")
     need(int(config.eval.flow_refine_starts) >= 0, "eval.flow_refine_starts", "an integer >= 0 (0 = off)")
-    need(int(config.eval.flow_refine_starts) == 0 or (int(config.eval.flow_refine_rounds) > 0
-                                                        and config.eval.pnp == "likelihood"),
-         "eval.flow_refine_starts", "0 unless eval.flow_refine_rounds > 0 and eval.pnp = 'likelihood' (the starts "
-         "are the pose search's, refined by the flow)")
     need(int(config.eval.flow_refine_start_rounds) >= -1, "eval.flow_refine_start_rounds",
          "an integer >= -1 (-1 = every start refined fully)")
     need(int(config.eval.flow_refine_shortlist) >= 0, "eval.flow_refine_shortlist",
@@ -412,7 +408,8 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # (ep2p_jax/flow_refine.py; needs a model that reads colours, whose database stores them); 0 = off
     config.eval.flow_refine_rounds = 0
     config.eval.flow_refine_threshold_px = 2.0
-    # eval.pnp=likelihood with eval.flow_refine_rounds: > 0 = the first pose search refines this many starts
+    # eval.pnp=likelihood with eval.flow_refine_rounds (ignored otherwise, so that the ablations of the main job are
+    # one override each): > 0 = the first pose search refines this many starts
     # (eval.search_shortlist, eval.search_distinct_radius) and each joins the estimate as a candidate of the flow
     # refinement; the refined candidate whose drawing agrees best with the query wins
     # (flow_refine.refine_best); 0 = the estimate only

@@ -82,7 +82,7 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("eval.flow_refine_rounds=2", "eval.flow_refine_rounds"),  # the tiny model reads no colours
     ("eval.flow_refine_threshold_px=0.0", "eval.flow_refine_threshold_px"),
     ("eval.flow_refine_starts=-1", "eval.flow_refine_starts"),
-    ("eval.flow_refine_starts=4", "eval.flow_refine_starts"),  # the tiny config refines nothing by flow
+    ("eval.flow_refine_starts=64", "eval.flow_refine_starts"),  # more than the first search's shortlist (32)
     ("eval.flow_refine_shortlist=-1", "eval.flow_refine_shortlist"),
     ("eval.flow_refine_start_rounds=-2", "eval.flow_refine_start_rounds"),
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
@@ -116,6 +116,8 @@ def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
         "eval.search_hypotheses", "eval.search_outlier_mass", "eval.flow_refine_rounds", "eval.flow_refine_starts",
         "eval.flow_refine_shortlist", "eval.search_distinct_radius"}
     assert view["data"]["synthetic_preset"] == "textured" and view["eval"]["pnp"] == "likelihood"
+    for ablation in ("eval.pnp=epnp_ransac", "eval.pnp=learned", "eval.flow_refine_rounds=0"):  # one override each
+        config_lib.validate(config_lib.apply_overrides(load("synthetic_view"), [ablation]))
     from ep2p_jax.models.ep2p import EP2PLoc
 
     model = EP2PLoc(load("synthetic_view").model)
