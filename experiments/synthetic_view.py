@@ -17,8 +17,9 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
 - localization by the pose search over the patch distributions (`eval.pnp=likelihood`), the only solver
   these distributions localize with, the view prior at half its learned strength (`eval.view_prior_scale`),
   6,000 minimal samples and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`);
-- the search's estimate and its 8 best distinct hypotheses (`eval.flow_refine_starts`, among 128:
-  `eval.flow_refine_shortlist`, (1 m, 10 deg) apart: `eval.search_distinct_radius`) refined by optical flow
+- the search's estimate and its 16 best distinct hypotheses (`eval.flow_refine_starts`, among 128:
+  `eval.flow_refine_shortlist`, (1 m, 10 deg) apart: `eval.search_distinct_radius`; the search refines only the
+  best of them: `eval.flow_refine_start_rounds=0`) refined by optical flow
   between the query and the retrieved submaps' coloured points rendered from each (`eval.flow_refine_rounds`),
   the refined pose whose drawing agrees best with the query kept: estimates within a few degrees become
   precise ones. The render-and-compare rounds (`eval.refine_rounds`) are off: with these candidates they
@@ -74,10 +75,12 @@ def get_config():
     # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: over four benchmark seeds, 324 queries, (1 m, 5 deg)
     # 55 -> 107 and (0.25 m, 2 deg) 8 -> 94 end to end, the model trained as before)
     config.eval.flow_refine_rounds = 3
-    # the first search's 8 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate, the
-    # refined pose whose drawing agrees best with the query kept, and no render-and-compare rounds (docs/probes.md,
-    # session 15: seeds 0-2 39 / 40 / 33 against 31 / 32 / 26 queries at (1 m, 5 deg), the model trained as before)
-    config.eval.flow_refine_starts = 8
+    # the first search's 16 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
+    # the best of them refined by the search itself), the refined pose whose drawing agrees best with the query kept,
+    # and no render-and-compare rounds (docs/probes.md, session 15: over four benchmark seeds, 324 queries, 81 / 116 /
+    # 145 against 62 / 94 / 107 at (0.1 m, 1 deg) / (0.25 m, 2 deg) / (1 m, 5 deg), the model trained as before)
+    config.eval.flow_refine_starts = 16
+    config.eval.flow_refine_start_rounds = 0
     config.eval.flow_refine_shortlist = 128
     config.eval.search_distinct_radius = (1.0, 10.0)
     return config
