@@ -36,6 +36,9 @@ VARIANTS = {  # name -> search_pose keywords beyond MAIN_JOB (the eval.search_* 
     "main job": {},
     "refine_top 4 (0.25 m, 3 deg apart)": {"refine_top": 4},
     "refine_top 8 of 128 (1 m, 10 deg apart)": {"refine_top": 8, "shortlist": 128, "distinct_radius": (1.0, 10.0)},
+    # the main job's first search since session 15 (eval.flow_refine_starts=16, flow_refine_start_rounds=0)
+    "16 of 128 (1 m, 10 deg apart), only the best refined": {"refine_top": 16, "shortlist": 128,
+                                                             "distinct_radius": (1.0, 10.0), "other_start_rounds": 0},
     "min_spread 16 px": {"min_spread_px": 16.0},
 }
 

@@ -410,8 +410,8 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.flow_refine_threshold_px = 2.0
     # eval.pnp=likelihood with eval.flow_refine_rounds (ignored otherwise, so that the ablations of the main job are
     # one override each): > 0 = the first pose search refines this many starts
-    # (eval.search_shortlist, eval.search_distinct_radius) and each joins the estimate as a candidate of the flow
-    # refinement; the refined candidate whose drawing agrees best with the query wins
+    # (among eval.flow_refine_shortlist, eval.search_distinct_radius apart) and each joins the estimate as a
+    # candidate of the flow refinement; the refined candidate whose drawing agrees best with the query wins
     # (flow_refine.refine_best); 0 = the estimate only
     config.eval.flow_refine_starts = 0
     # eval.flow_refine_starts > 0: > 0 = the first search's shortlist (among which its starts are chosen), the

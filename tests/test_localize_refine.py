@@ -326,10 +326,9 @@ def test_refine_extrapolate_adds_the_camera_beyond_each_search_result(monkeypatc
 
 def test_flow_refine_shortlist_widens_the_first_search_only(monkeypatch):
     """eval.flow_refine_shortlist: the first search, whose starts go to the flow refinement, shortlists that many
-    hypotheses and refines eval.flow_refine_starts of them (the others than its best by
-    eval.flow_refine_start_rounds guided rounds); the rounds' searches keep eval.search_shortlist and
-    eval.search_refine_top, every start refined fully. With the key at 0, or without starts to hand over, every search uses
-    eval.search_shortlist."""
+    hypotheses and refines eval.flow_refine_starts of them (all but its best by eval.flow_refine_start_rounds
+    guided rounds); the rounds' searches keep eval.search_shortlist and eval.search_refine_top, every start
+    refined fully. With the key at 0, or without starts to hand over, every search uses eval.search_shortlist."""
     config = _tiny_with_eval(refine_rounds=2, refine_searches=1, flow_refine_rounds=2, flow_refine_starts=3,
                              flow_refine_shortlist=96, search_shortlist=8, search_refine_top=1,
                              flow_refine_start_rounds=2)
