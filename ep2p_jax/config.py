@@ -201,6 +201,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "eval.flow_refine_rounds", "0 for a model that reads no colours (model.point.colour_features or view_image: "
          "the database then holds no point colours to render)")
     need(float(config.eval.flow_refine_threshold_px) > 0, "eval.flow_refine_threshold_px", "> 0 pixels")
+    need(int(config.eval.flow_refine_final_rounds) >= 0, "eval.flow_refine_final_rounds", "an integer >= 0 (0 = none)")
     need(int(config.eval.flow_refine_starts) >= 0, "eval.flow_refine_starts", "an integer >= 0 (0 = off)")
     need(int(config.eval.flow_refine_start_rounds) >= -1, "eval.flow_refine_start_rounds",
          "an integer >= -1 (-1 = every start refined fully)")
@@ -408,6 +409,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # (ep2p_jax/flow_refine.py; needs a model that reads colours, whose database stores them); 0 = off
     config.eval.flow_refine_rounds = 0
     config.eval.flow_refine_threshold_px = 2.0
+    # eval.flow_refine_rounds > 0: the winning candidate (the estimate alone when there are no others), when it kept
+    # all its rounds, refined by this many more (flow_refine.refine_best's final_rounds); 0 = none
+    config.eval.flow_refine_final_rounds = 0
     # eval.pnp=likelihood with eval.flow_refine_rounds (ignored otherwise, so that the ablations of the main job are
     # one override each): > 0 = the first pose search refines this many starts
     # (among eval.flow_refine_shortlist, eval.search_distinct_radius apart) and each joins the estimate as a

@@ -324,7 +324,8 @@ def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, quer
     refined, _ = flow_refine.refine_best([pose_local] + list(others or []), points[keep],
                                          (colours[keep] + 1.0) * 127.5, image, np.asarray(query.K, np.float64),
                                          int(config.eval.flow_refine_rounds),
-                                         float(config.eval.flow_refine_threshold_px))
+                                         float(config.eval.flow_refine_threshold_px),
+                                         int(config.eval.flow_refine_final_rounds))
     return refined.pose
 
 

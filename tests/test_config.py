@@ -85,6 +85,7 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("eval.flow_refine_starts=64", "eval.flow_refine_starts"),  # more than the first search's shortlist (32)
     ("eval.flow_refine_shortlist=-1", "eval.flow_refine_shortlist"),
     ("eval.flow_refine_start_rounds=-2", "eval.flow_refine_start_rounds"),
+    ("eval.flow_refine_final_rounds=-1", "eval.flow_refine_final_rounds"),
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])

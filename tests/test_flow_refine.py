@@ -318,3 +318,31 @@ def test_refine_best_keeps_the_refined_candidate_that_agrees_best(scene, monkeyp
     monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: flow_refine.FlowRefinement(start, 0, 0.0))
     result, index = flow_refine.refine_best([first, second], points, colours, image, K, rounds=1)
     assert index == 0 and result.pose is first  # no candidate kept a round: the estimate, as it was
+
+
+def test_refine_best_final_rounds_go_on_from_the_winner_only(scene, monkeypatch):
+    """final_rounds = k: the winner ends where refine_pose from its start with rounds + k ends (RANSAC is
+    deterministic); the other candidates get rounds only; a winner that stopped early is left as it was."""
+    points, colours, image = scene
+    rng = np.random.default_rng(13)
+    near, far = photometric.perturbed(TRUTH, 0.2, 4.0, rng), photometric.perturbed(TRUTH, 0.0, 150.0, rng)
+    result, index = flow_refine.refine_best([far, near], points, colours, image, K, rounds=1, final_rounds=2)
+    want = flow_refine.refine_pose(near, points, colours, image, K, rounds=3)
+    assert index == 1 and want.rounds == 3 and result.rounds == 3
+    np.testing.assert_allclose(result.pose, want.pose, atol=1e-12)
+    assert result.inlier_fraction == want.inlier_fraction
+    plain, _ = flow_refine.refine_best([far, near], points, colours, image, K, rounds=1)
+    assert plain.rounds == 1 and not np.allclose(plain.pose, result.pose, atol=1e-9)
+    calls = []  # stand-ins: which starts get how many rounds
+    real = flow_refine.refine_pose
+    monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: calls.append((start[0, 3], args[-2])) or
+                        real(start, *args))
+    flow_refine.refine_best([far, near], points, colours, image, K, rounds=1, final_rounds=2)
+    assert [rounds for _, rounds in calls] == [1, 1, 2] and calls[2][0] != near[0, 3]  # from the winner's pose
+    monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: calls.append(args[-2]) or
+                        flow_refine.FlowRefinement(start, 1, 0.5))
+    calls.clear()
+    stopped, _ = flow_refine.refine_best([near], points, colours, image, K, rounds=2, final_rounds=3)
+    assert calls == [2] and stopped.rounds == 1  # kept 1 of 2 rounds: no more
+    with pytest.raises(ValueError, match="final_rounds"):
+        flow_refine.refine_best([near], points, colours, image, K, rounds=1, final_rounds=-1)
