@@ -202,6 +202,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "the database then holds no point colours to render)")
     need(float(config.eval.flow_refine_threshold_px) > 0, "eval.flow_refine_threshold_px", "> 0 pixels")
     need(int(config.eval.flow_refine_final_rounds) >= 0, "eval.flow_refine_final_rounds", "an integer >= 0 (0 = none)")
+    need(float(config.eval.flow_refine_final_threshold_px) >= 0, "eval.flow_refine_final_threshold_px",
+         ">= 0 pixels (0 = eval.flow_refine_threshold_px)")
     need(int(config.eval.flow_refine_starts) >= 0, "eval.flow_refine_starts", "an integer >= 0 (0 = off)")
     need(int(config.eval.flow_refine_start_rounds) >= -1, "eval.flow_refine_start_rounds",
          "an integer >= -1 (-1 = every start refined fully)")
@@ -412,6 +414,8 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # eval.flow_refine_rounds > 0: the winning candidate (the estimate alone when there are no others), when it kept
     # all its rounds, refined by this many more (flow_refine.refine_best's final_rounds); 0 = none
     config.eval.flow_refine_final_rounds = 0
+    # their RANSAC threshold in pixels; 0 = eval.flow_refine_threshold_px
+    config.eval.flow_refine_final_threshold_px = 0.0
     # eval.pnp=likelihood with eval.flow_refine_rounds (ignored otherwise, so that the ablations of the main job are
     # one override each): > 0 = the first pose search refines this many starts
     # (among eval.flow_refine_shortlist, eval.search_distinct_radius apart) and each joins the estimate as a

@@ -325,7 +325,9 @@ def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, quer
                                          (colours[keep] + 1.0) * 127.5, image, np.asarray(query.K, np.float64),
                                          int(config.eval.flow_refine_rounds),
                                          float(config.eval.flow_refine_threshold_px),
-                                         int(config.eval.flow_refine_final_rounds))
+                                         int(config.eval.flow_refine_final_rounds),
+                                         float(config.eval.flow_refine_final_threshold_px
+                                               or config.eval.flow_refine_threshold_px))
     return refined.pose
 
 

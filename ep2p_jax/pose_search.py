@@ -25,6 +25,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from ep2p_jax import geometry
+
 OUTLIER_MASS = 1e-3  # eps: a point's likelihood never falls below this (occlusion, clutter)
 SCORING_POINTS = 1024  # every hypothesis is scored on this many points first ...
 SHORTLIST = 32  # ... and the most likely SHORTLIST on all (search_pose's `shortlist`)
@@ -280,10 +282,8 @@ def _refine(pose, best_score, x3d, log_q, table, centres, K, image_hw, stride, g
 
 def _near(pose: np.ndarray, prior: np.ndarray, radius: tuple[float, float]) -> bool:
     """Camera centres within radius[0] m and orientations within radius[1] deg."""
-    centre, prior_centre = -pose[:3, :3].T @ pose[:3, 3], -prior[:3, :3].T @ prior[:3, 3]
-    cosine = (np.trace(pose[:3, :3] @ prior[:3, :3].T) - 1.0) / 2.0
-    return bool(np.linalg.norm(centre - prior_centre) <= radius[0]
-                and np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))) <= radius[1])
+    metres, degrees = geometry.pose_errors_f64(pose, prior)
+    return bool(metres <= radius[0] and degrees <= radius[1])
 
 
 LOCAL_ROUNDS = 10  # random perturbations of the camera, shrinking from 0.2 m / 2 deg by half every 2 rounds

@@ -339,6 +339,12 @@ def test_refine_best_final_rounds_go_on_from_the_winner_only(scene, monkeypatch)
                         real(start, *args))
     flow_refine.refine_best([far, near], points, colours, image, K, rounds=1, final_rounds=2)
     assert [rounds for _, rounds in calls] == [1, 1, 2] and calls[2][0] != near[0, 3]  # from the winner's pose
+    thresholds = []
+    monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: thresholds.append(args[-1]) or
+                        real(start, *args))
+    flow_refine.refine_best([near], points, colours, image, K, rounds=1, threshold_px=2.0, final_rounds=2,
+                            final_threshold_px=0.75)
+    assert thresholds == [2.0, 0.75]
     monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: calls.append(args[-2]) or
                         flow_refine.FlowRefinement(start, 1, 0.5))
     calls.clear()
