@@ -17,6 +17,7 @@ import ml_collections
 from ep2p_jax.atomic_io import atomic_write_text
 
 OVERRIDE_PREFIX = "--config."
+FLOW_MAPS = ("retrieved", "area", "area_final")  # eval.flow_refine_map
 
 
 def load_config_file(path: str | os.PathLike) -> ml_collections.ConfigDict:
@@ -204,6 +205,10 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(config.eval.flow_refine_final_rounds) >= 0, "eval.flow_refine_final_rounds", "an integer >= 0 (0 = none)")
     need(float(config.eval.flow_refine_final_threshold_px) >= 0, "eval.flow_refine_final_threshold_px",
          ">= 0 pixels (0 = eval.flow_refine_threshold_px)")
+    need(config.eval.flow_refine_map in FLOW_MAPS, "eval.flow_refine_map", f"one of {FLOW_MAPS}")
+    need(config.eval.flow_refine_map != "area_final" or int(config.eval.flow_refine_final_rounds) > 0,
+         "eval.flow_refine_map", "'retrieved' or 'area' when eval.flow_refine_final_rounds is 0 ('area_final' draws the "
+         "area's map in those rounds only)")
     need(int(config.eval.flow_refine_starts) >= 0, "eval.flow_refine_starts", "an integer >= 0 (0 = off)")
     need(int(config.eval.flow_refine_start_rounds) >= -1, "eval.flow_refine_start_rounds",
          "an integer >= -1 (-1 = every start refined fully)")
@@ -416,6 +421,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.flow_refine_final_rounds = 0
     # their RANSAC threshold in pixels; 0 = eval.flow_refine_threshold_px
     config.eval.flow_refine_final_threshold_px = 0.0
+    # what the flow refinement draws: "retrieved" = the retrieved submaps' kept points; "area" = the anchor's area's
+    # whole coloured scan (<area>/map.npy + map_rgb.npy, ep2p_jax/flow_map.py) in every round; "area_final" = that
+    # scan in the winner's eval.flow_refine_final_rounds only; an area without the files: the retrieved points
+    config.eval.flow_refine_map = "retrieved"
     # eval.pnp=likelihood with eval.flow_refine_rounds (ignored otherwise, so that the ablations of the main job are
     # one override each): > 0 = the first pose search refines this many starts
     # (among eval.flow_refine_shortlist, eval.search_distinct_radius apart) and each joins the estimate as a

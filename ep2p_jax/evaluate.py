@@ -25,7 +25,7 @@ from tqdm import tqdm
 from ep2p_jax import compile_cache, compiled
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
-from ep2p_jax import eval_report, geometry, metrics, pose_files
+from ep2p_jax import eval_report, flow_map, geometry, metrics, pose_files
 from ep2p_jax import localize as localize_lib
 from ep2p_jax.data import batching, benchmark
 from ep2p_jax.models.ep2p import EP2PLoc
@@ -245,6 +245,9 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     candidates = database_lib.concatenate([build(area, "test") for area in test_areas]) if registration else db
     arrays = None if registration else database_lib.device_arrays(db)
     localize = localize_lib.make_localize(config, params)
+    # eval.flow_refine_map: the test areas' dense maps for the flow refinement (registration: none)
+    wants_map = int(config.eval.flow_refine_rounds) > 0 and config.eval.flow_refine_map != "retrieved"
+    area_map = flow_map.load(root, db.areas) if wants_map and not registration else None
     model = EP2PLoc(config.model)
     label_fn = _label_fn(config, model.stride)
     image_hw = tuple(config.model.image_hw)
@@ -253,7 +256,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         start = time.perf_counter()
         pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
         target = database_lib.device_arrays(database_lib.subset(candidates, index)) if registration else arrays
-        out = jax.device_get(localize(localize_lib.Query(pixels, K), target))
+        out = jax.device_get(localize(localize_lib.Query(pixels, K), target, area_map))
         return out, pixels, K, time.perf_counter() - start
 
     run(0, queries[0][1])  # compile outside the timed loop (runtime = loading to pose, warm)

@@ -199,13 +199,15 @@ def rendering_agreement(pose: np.ndarray, points: np.ndarray, colours: np.ndarra
 
 def refine_best(starts: list[np.ndarray], points: np.ndarray, colours: np.ndarray, image: np.ndarray,
                 K: np.ndarray, rounds: int, threshold_px: float = 2.0,
-                final_rounds: int = 0, final_threshold_px: float | None = None) -> tuple[FlowRefinement, int]:
+                final_rounds: int = 0, final_threshold_px: float | None = None,
+                final_map: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[FlowRefinement, int]:
     """`refine_pose` from every start T_cw (the estimate first, then other candidates); of those with at least one
     kept round the one whose drawing agrees best with the query (`rendering_agreement`) wins, the earlier on a
     tie. Returns (that refinement, its index); the first start's refinement (index 0) when none kept a round.
     final_rounds: the winner, when it kept all its rounds, goes on for this many more (what `refine_pose` from its
     start with rounds + final_rounds gives), at RANSAC threshold final_threshold_px (None: threshold_px); a
-    refinement that stopped early would stop at the same round again."""
+    refinement that stopped early would stop at the same round again. final_map: (points, colours) that those
+    rounds draw instead (a denser map, `flow_map.crop`); the winner then goes on whatever it kept."""
     if final_rounds < 0:
         raise ValueError(f"final_rounds must be >= 0, got {final_rounds}")
     results = [refine_pose(start, points, colours, image, K, rounds, threshold_px) for start in starts]
@@ -216,8 +218,9 @@ def refine_best(starts: list[np.ndarray], points: np.ndarray, colours: np.ndarra
             if score > best_score:
                 best, best_score = index, score
     winner = results[best]
-    if final_rounds > 0 and winner.rounds == rounds > 0:
-        more = refine_pose(winner.pose, points, colours, image, K, final_rounds,
+    if final_rounds > 0 and (final_map is not None or winner.rounds == rounds > 0):
+        final_points, final_colours = (points, colours) if final_map is None else final_map
+        more = refine_pose(winner.pose, final_points, final_colours, image, K, final_rounds,
                            threshold_px if final_threshold_px is None else final_threshold_px)
         if more.rounds > 0:
             winner = FlowRefinement(more.pose, winner.rounds + more.rounds, more.inlier_fraction)

@@ -25,6 +25,7 @@ from tqdm import tqdm
 from ep2p_jax import compile_cache, compiled
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
+from ep2p_jax import flow_map as flow_map_lib
 from ep2p_jax import flow_refine, geometry, metrics, pnp, pose_files, pose_search
 from ep2p_jax.data import benchmark
 from ep2p_jax.models import heads
@@ -309,11 +310,14 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
 
 
 def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, query: Query,
-                 db: database_lib.DatabaseArrays, retrieved: np.ndarray, others: list | None = None) -> np.ndarray:
+                 db: database_lib.DatabaseArrays, retrieved: np.ndarray, others: list | None = None,
+                 area_map: flow_map_lib.FlowMap | None = None) -> np.ndarray:
     """eval.flow_refine_rounds: the estimate (anchor frame) refined by optical flow between the query and the
     retrieved submaps' coloured points rendered from it (`flow_refine.refine_pose`): f64[4, 4]. others: more
     candidate poses (eval.flow_refine_starts), each refined too; the refined pose whose drawing agrees best
-    with the query wins (`flow_refine.refine_best`)."""
+    with the query wins (`flow_refine.refine_best`). area_map: the areas' dense maps, drawn instead of the
+    retrieved points as eval.flow_refine_map says (every round: "area"; the winner's final rounds: "area_final")
+    where the anchor's area has one."""
     points, valid, _ = jax.device_get(_GATHER(db, jnp.asarray(retrieved)))
     colours = np.asarray(jax.device_get(db.colours[jnp.asarray(retrieved)]), np.float32).reshape(-1, 3)
     if len(colours) != len(points):
@@ -321,13 +325,21 @@ def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, quer
                          "model.point.colour_features or view_image)")
     image = np.clip(np.round((np.asarray(query.pixels, np.float32) + 1.0) * 127.5), 0, 255).astype(np.uint8)
     keep = np.flatnonzero(valid)
-    refined, _ = flow_refine.refine_best([pose_local] + list(others or []), points[keep],
-                                         (colours[keep] + 1.0) * 127.5, image, np.asarray(query.K, np.float64),
+    points, colours = np.asarray(points[keep], np.float64), (colours[keep] + 1.0) * 127.5
+    mode, dense = str(config.eval.flow_refine_map), None
+    if mode != "retrieved" and area_map is not None:
+        anchor = int(retrieved[0])
+        centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
+        dense = flow_map_lib.crop(area_map, anchor, centroid)
+    if mode == "area" and dense is not None:
+        points, colours, dense = dense[0], dense[1], None
+    refined, _ = flow_refine.refine_best([pose_local] + list(others or []), points,
+                                         colours, image, np.asarray(query.K, np.float64),
                                          int(config.eval.flow_refine_rounds),
                                          float(config.eval.flow_refine_threshold_px),
                                          int(config.eval.flow_refine_final_rounds),
                                          float(config.eval.flow_refine_final_threshold_px
-                                               or config.eval.flow_refine_threshold_px))
+                                               or config.eval.flow_refine_threshold_px), dense)
     return refined.pose
 
 
@@ -529,7 +541,8 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
     consistency_params = None if factor == 1.0 or solver != "likelihood" else temper_view_prior(params, factor)
     flow_rounds = int(config.eval.flow_refine_rounds)
 
-    def localize(query: Query, db: database_lib.DatabaseArrays) -> LocalizeOutput:
+    def localize(query: Query, db: database_lib.DatabaseArrays,
+                 area_map: flow_map_lib.FlowMap | None = None) -> LocalizeOutput:
         _check_inputs(config, query, db)
         out = core(params, Query(jnp.asarray(query.pixels, jnp.float32), jnp.asarray(query.K, jnp.float32)), db)
         if solver == "learned" and flow_rounds == 0:
@@ -555,7 +568,7 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
             pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
                                               float(config.eval.ransac_threshold_px))
         if flow_rounds > 0:
-            pose_local = flow_refined(config, pose_local, query, db, out.retrieved, others)
+            pose_local = flow_refined(config, pose_local, query, db, out.retrieved, others, area_map)
         anchor = int(out.retrieved[0])
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
         success = bool(np.all(np.isfinite(pose_local)) and inliers >= MIN_SUCCESS_INLIERS)

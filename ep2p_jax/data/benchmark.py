@@ -221,3 +221,26 @@ def load_submap_colours(pointcloud_path: str | os.PathLike, num_points: int) -> 
             f"point colours {path}: expected uint8[{num_points}, 3] (one RGB row per point of "
             f"{pointcloud_path}), got {colours.dtype}{list(colours.shape)}")
     return colours
+
+
+AREA_MAP_FILE, AREA_MAP_COLOUR_FILE = "map.npy", "map_rgb.npy"  # ours, beside <area>/pointcloud (docs/design.md 4)
+
+
+def load_area_map(root: str | os.PathLike, area: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The whole coloured map of an area, (points f64[N, 3] world, colours u8[N, 3]), from <area>/map.npy and
+    <area>/map_rgb.npy (the synthetic generator writes both); None when either is absent. Files that exist but
+    do not fit each other are an error."""
+    points_path = os.path.join(os.fspath(root), area, AREA_MAP_FILE)
+    colours_path = os.path.join(os.fspath(root), area, AREA_MAP_COLOUR_FILE)
+    if not (os.path.isfile(points_path) and os.path.isfile(colours_path)):
+        return None
+    try:
+        points, colours = np.load(points_path, allow_pickle=False), np.load(colours_path, allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise BenchmarkFormatError(f"cannot read the map of {area} ({points_path}, {colours_path}): {error}") from None
+    if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.floating):
+        raise BenchmarkFormatError(f"{points_path}: expected a float array [N, 3], got {points.dtype}{list(points.shape)}")
+    if colours.dtype != np.uint8 or colours.shape != points.shape:
+        raise BenchmarkFormatError(f"{colours_path}: expected uint8{list(points.shape)} (one RGB row per point of "
+                                   f"{points_path}), got {colours.dtype}{list(colours.shape)}")
+    return points.astype(np.float64), colours
