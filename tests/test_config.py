@@ -87,6 +87,8 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("eval.flow_refine_start_rounds=-2", "eval.flow_refine_start_rounds"),
     ("eval.flow_refine_final_rounds=-1", "eval.flow_refine_final_rounds"),
     ("eval.flow_refine_final_threshold_px=-1.0", "eval.flow_refine_final_threshold_px"),
+    ("eval.flow_refine_map=dense", "eval.flow_refine_map"),
+    ("eval.flow_refine_map=area_final", "eval.flow_refine_map"),  # needs eval.flow_refine_final_rounds > 0
     ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ep2p_jax import database, flow_refine, geometry, localize, photometric
+from ep2p_jax import database, flow_map, flow_refine, geometry, localize, photometric
 from _box_scene import BoxScene, look_at_pose
 
 ROOM = BoxScene((0.0, 0.0, 0.0), (8.0, 6.0, 3.0), (((4.5, 2.4, 0.0), (5.3, 3.2, 2.2)),))
@@ -159,27 +159,10 @@ def test_localize_refines_the_anchor_frame_estimate_on_the_retrieved_points(scen
     """localize.flow_refined gathers the retrieved submaps' points into the anchor frame, their colours from
     [-1, 1] to 0-255 and the query from [-1, 1] to u8, then calls refine_pose: the same pose as that call on
     the world points with the world pose, moved into the anchor frame."""
-    import os
-
-    from ep2p_jax import config as config_lib
-
     points, colours, image = scene
-    config = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "..", "experiments", "tiny.py"))
+    config = tiny_config()
     config.eval.flow_refine_rounds = 2
-    halves = np.array_split(np.random.default_rng(6).permutation(len(points)), 2)
-    budget = max(len(h) for h in halves) + 7
-    centroids = np.array([points[h].mean(0) for h in halves])
-    local = np.zeros((2, budget, 3), np.float32)
-    rgb = np.zeros((2, budget, 3), np.float16)
-    valid = np.zeros((2, budget), bool)
-    for s, h in enumerate(halves):
-        local[s, :len(h)], valid[s, :len(h)] = points[h] - centroids[s], True
-        rgb[s, :len(h)] = colours[h] / 127.5 - 1.0
-    dim = 4
-    db = database.DatabaseArrays(
-        jnp.asarray(local), jnp.asarray(valid), jnp.zeros((2, budget, dim), jnp.float16), jnp.zeros((2, 8)),
-        jnp.asarray(centroids, jnp.float32), jnp.asarray(centroids - centroids.astype(np.float32), jnp.float32),
-        jnp.zeros((2, 0, 1), jnp.float16), jnp.zeros((2, 0, 2), jnp.float32), jnp.asarray(rgb))
+    db, local, rgb, valid, centroids = two_submaps(points, colours)
     retrieved = np.array([1, 0])
     anchor = centroids[1]
     start_world = photometric.perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(7))
@@ -197,6 +180,67 @@ def test_localize_refines_the_anchor_frame_estimate_on_the_retrieved_points(scen
     no_colours = db._replace(colours=jnp.zeros((2, 0, 3), jnp.float16))
     with pytest.raises(ValueError, match="model.point.colour_features"):
         localize.flow_refined(config, start_local, query, no_colours, retrieved)
+
+
+def tiny_config():
+    import os
+
+    from ep2p_jax import config as config_lib
+    return config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "..", "experiments", "tiny.py"))
+
+
+def two_submaps(points, colours):
+    """A database of two submaps (the points split in halves, each minus its centroid, colours in [-1, 1]
+    as f16, 7 invalid slots each): (DatabaseArrays, local, rgb, valid, centroids)."""
+    halves = np.array_split(np.random.default_rng(6).permutation(len(points)), 2)
+    budget = max(len(h) for h in halves) + 7
+    centroids = np.array([points[h].mean(0) for h in halves])
+    local = np.zeros((2, budget, 3), np.float32)
+    rgb = np.zeros((2, budget, 3), np.float16)
+    valid = np.zeros((2, budget), bool)
+    for s, h in enumerate(halves):
+        local[s, :len(h)], valid[s, :len(h)] = points[h] - centroids[s], True
+        rgb[s, :len(h)] = colours[h] / 127.5 - 1.0
+    dim = 4
+    db = database.DatabaseArrays(
+        jnp.asarray(local), jnp.asarray(valid), jnp.zeros((2, budget, dim), jnp.float16), jnp.zeros((2, 8)),
+        jnp.asarray(centroids, jnp.float32), jnp.asarray(centroids - centroids.astype(np.float32), jnp.float32),
+        jnp.zeros((2, 0, 1), jnp.float16), jnp.zeros((2, 0, 2), jnp.float32), jnp.asarray(rgb))
+    return db, local, rgb, valid, centroids
+
+
+def test_flow_refined_draws_the_areas_map_in_every_round_or_in_the_final_rounds_only(scene):
+    """eval.flow_refine_map: "area" = refine_pose on the map's crop around the anchor (its frame) from the
+    start; "area_final" = the rounds on the retrieved points, then the final rounds on that crop; an anchor
+    whose area has no map (or no map given) refines on the retrieved points as "retrieved" does."""
+    points, colours, image = scene
+    db, local, rgb, valid, centroids = two_submaps(points[::4], colours[::4])  # the database: a sparse sample
+    area_map = flow_map.FlowMap((points,), (np.round(colours).astype(np.uint8),), np.array([0, 0], np.int32))
+    retrieved, anchor = np.array([1, 0]), centroids[1]
+    start = geometry.pose_in_frame_f64(photometric.perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(7)), anchor)
+    query = localize.Query(jnp.asarray(image / 127.5 - 1.0, jnp.float32), jnp.asarray(K, jnp.float32))
+    config = tiny_config()
+    config.eval.flow_refine_rounds, config.eval.flow_refine_final_rounds = 1, 2
+    crop_points, crop_colours = flow_map.crop(area_map, 1, anchor)
+    assert len(crop_points) > 1000
+    config.eval.flow_refine_map = "retrieved"
+    plain = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map)
+    config.eval.flow_refine_map = "area"
+    got = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map)
+    want = flow_refine.refine_pose(start, crop_points, crop_colours, image, K, rounds=3)
+    np.testing.assert_allclose(got, want.pose, atol=1e-6)
+    assert not np.allclose(got, plain, atol=1e-4)
+    np.testing.assert_allclose(localize.flow_refined(config, start, query, db, retrieved), plain, atol=1e-12)
+    no_map = area_map._replace(submap_area=np.array([0, -1], np.int32))  # the anchor (submap 1) has none
+    np.testing.assert_allclose(localize.flow_refined(config, start, query, db, retrieved, area_map=no_map), plain,
+                               atol=1e-12)
+    config.eval.flow_refine_map = "area_final"
+    got = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map)
+    config.eval.flow_refine_final_rounds, config.eval.flow_refine_map = 0, "retrieved"
+    first = localize.flow_refined(config, start, query, db, retrieved)
+    want = flow_refine.refine_pose(first, crop_points, crop_colours, image, K, rounds=2)
+    assert want.rounds == 2
+    np.testing.assert_allclose(got, want.pose, atol=1e-6)
 
 
 def test_refine_pose_keeps_no_round_that_fails_its_tests(scene, monkeypatch):
@@ -254,7 +298,7 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
 
     seen = []
     monkeypatch.setattr(localize, "_check_inputs", lambda *args: None)
-    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query, db, retrieved, others=None: (
+    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query, db, retrieved, others=None, area_map=None: (
         seen.append((np.asarray(pose).copy(), np.asarray(retrieved).copy())) or refined))
     centroid = np.array([[1.0, 2.0, 3.0], [5.0, -1.0, 0.5]], np.float32)
     db = types.SimpleNamespace(centroid_hi=centroid, centroid_lo=np.zeros_like(centroid))
@@ -276,7 +320,7 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
     # eval.pnp=likelihood: the first search's refined starts (appended by likelihood_pose) reach flow_refined
     config.eval.flow_refine_rounds, config.eval.flow_refine_starts = 2, 2
     handed = []
-    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query_, db_, retrieved, others=None: (
+    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query_, db_, retrieved, others=None, area_map=None: (
         handed.append([np.asarray(o).copy() for o in others]) or refined))
     starts = [np.eye(4) * 2.0, np.eye(4) * 3.0]
     monkeypatch.setattr(localize, "likelihood_pose", lambda *args, starts_out=None: (
