@@ -207,7 +207,8 @@ def refine_best(starts: list[np.ndarray], points: np.ndarray, colours: np.ndarra
     final_rounds: the winner, when it kept all its rounds, goes on for this many more (what `refine_pose` from its
     start with rounds + final_rounds gives), at RANSAC threshold final_threshold_px (None: threshold_px); a
     refinement that stopped early would stop at the same round again. final_map: (points, colours) that those
-    rounds draw instead (a denser map, `flow_map.crop`); the winner then goes on whatever it kept."""
+    rounds draw instead (a denser map, `flow_map.crop`); the winner then goes on whatever it kept. The final rounds'
+    pose replaces the winner's only when its drawing (of those points) agrees with the query at least as well."""
     if final_rounds < 0:
         raise ValueError(f"final_rounds must be >= 0, got {final_rounds}")
     results = [refine_pose(start, points, colours, image, K, rounds, threshold_px) for start in starts]
@@ -222,6 +223,7 @@ def refine_best(starts: list[np.ndarray], points: np.ndarray, colours: np.ndarra
         final_points, final_colours = (points, colours) if final_map is None else final_map
         more = refine_pose(winner.pose, final_points, final_colours, image, K, final_rounds,
                            threshold_px if final_threshold_px is None else final_threshold_px)
-        if more.rounds > 0:
+        if more.rounds > 0 and (rendering_agreement(more.pose, final_points, final_colours, image, K)
+                                >= rendering_agreement(winner.pose, final_points, final_colours, image, K)):
             winner = FlowRefinement(more.pose, winner.rounds + more.rounds, more.inlier_fraction)
     return winner, best

@@ -396,3 +396,13 @@ def test_refine_best_final_rounds_go_on_from_the_winner_only(scene, monkeypatch)
     assert calls == [2] and stopped.rounds == 1  # kept 1 of 2 rounds: no more
     with pytest.raises(ValueError, match="final_rounds"):
         flow_refine.refine_best([near], points, colours, image, K, rounds=1, final_rounds=-1)
+    # final rounds that walk away (their drawing agrees worse with the query) are dropped
+    astray = photometric.perturbed(TRUTH, 0.3, 8.0, np.random.default_rng(14))
+    monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: flow_refine.FlowRefinement(
+        TRUTH if args[-2] == 1 else astray, 1, 0.5))
+    kept, _ = flow_refine.refine_best([near], points, colours, image, K, rounds=1, final_rounds=2)
+    assert kept.rounds == 1 and kept.pose is TRUTH
+    monkeypatch.setattr(flow_refine, "refine_pose", lambda start, *args: flow_refine.FlowRefinement(
+        astray if args[-2] == 1 else TRUTH, 1, 0.5))
+    taken, _ = flow_refine.refine_best([near], points, colours, image, K, rounds=1, final_rounds=2)
+    assert taken.rounds == 2 and taken.pose is TRUTH
