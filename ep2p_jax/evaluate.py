@@ -244,10 +244,9 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     # registration: each query against its own submap only (IPR with the query's pose, as a database submap)
     candidates = database_lib.concatenate([build(area, "test") for area in test_areas]) if registration else db
     arrays = None if registration else database_lib.device_arrays(db)
-    localize = localize_lib.make_localize(config, params)
     # eval.flow_refine_map: the test areas' dense maps for the flow refinement (registration: none)
-    wants_map = int(config.eval.flow_refine_rounds) > 0 and config.eval.flow_refine_map != "retrieved"
-    area_map = flow_map.load(root, db.areas) if wants_map and not registration else None
+    localize = localize_lib.make_localize(config, params,
+                                          area_map=None if registration else flow_map.load_for(config, db.areas))
     model = EP2PLoc(config.model)
     label_fn = _label_fn(config, model.stride)
     image_hw = tuple(config.model.image_hw)
@@ -256,7 +255,7 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
         start = time.perf_counter()
         pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
         target = database_lib.device_arrays(database_lib.subset(candidates, index)) if registration else arrays
-        out = jax.device_get(localize(localize_lib.Query(pixels, K), target, area_map))
+        out = jax.device_get(localize(localize_lib.Query(pixels, K), target))
         return out, pixels, K, time.perf_counter() - start
 
     run(0, queries[0][1])  # compile outside the timed loop (runtime = loading to pose, warm)

@@ -41,6 +41,14 @@ def load(root: str, submap_areas: tuple[str, ...]) -> FlowMap | None:
     return FlowMap(tuple(points), tuple(colours), np.array([index.get(a, -1) for a in submap_areas], np.int32))
 
 
+def load_for(config, submap_areas: tuple[str, ...]) -> FlowMap | None:
+    """`load` under config.data.root when the config's flow refinement draws the areas' maps
+    (eval.flow_refine_rounds > 0, eval.flow_refine_map != "retrieved"), else None (nothing read)."""
+    if int(config.eval.flow_refine_rounds) == 0 or config.eval.flow_refine_map == "retrieved":
+        return None
+    return load(config.data.root, submap_areas)
+
+
 def crop(flow_map: FlowMap, submap: int, centroid: np.ndarray,
          radius: float = CROP_RADIUS_M) -> tuple[np.ndarray, np.ndarray] | None:
     """The map points within `radius` m of database submap `submap`'s centroid f64[3] (world), in its frame

@@ -524,12 +524,15 @@ def _check_inputs(config: ml_collections.ConfigDict, query: Query, db: database_
                          f"{config.model.global_dim}-d: it was built by another model")
 
 
-def make_localize(config: ml_collections.ConfigDict, params, solver: str | None = None) -> Callable:
+def make_localize(config: ml_collections.ConfigDict, params, solver: str | None = None,
+                  area_map: flow_map_lib.FlowMap | None = None) -> Callable:
     """localize(query: Query, db: DatabaseArrays) -> LocalizeOutput, compiled once per shape.
 
     solver: 'learned' | 'epnp_ransac' (default config.eval.pnp). The learned solver runs fully
     inside jit; epnp_ransac runs the jitted stages, then OpenCV on the host (outputs NumPy).
     `localize.num_traces()` counts traces of the localize cores (compiled.trace_count; tests guard it).
+    area_map: the dense maps of db's areas that eval.flow_refine_map draws (`flow_map.load_for`); None: the
+    retrieved points.
     """
     solver = solver or config.eval.pnp
     if solver not in SOLVERS:
@@ -541,8 +544,7 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
     consistency_params = None if factor == 1.0 or solver != "likelihood" else temper_view_prior(params, factor)
     flow_rounds = int(config.eval.flow_refine_rounds)
 
-    def localize(query: Query, db: database_lib.DatabaseArrays,
-                 area_map: flow_map_lib.FlowMap | None = None) -> LocalizeOutput:
+    def localize(query: Query, db: database_lib.DatabaseArrays) -> LocalizeOutput:
         _check_inputs(config, query, db)
         out = core(params, Query(jnp.asarray(query.pixels, jnp.float32), jnp.asarray(query.K, jnp.float32)), db)
         if solver == "learned" and flow_rounds == 0:
@@ -660,7 +662,7 @@ def load_localize(workdir: str, config: ml_collections.ConfigDict | None = None,
         ident = database_lib.identity(config, params, area, split)
         parts.append(database_lib.load_database(database_lib.database_path(workdir, area, ident), ident))
     db = database_lib.concatenate(parts)
-    return make_localize(config, params), db
+    return make_localize(config, params, area_map=flow_map_lib.load_for(config, db.areas)), db
 
 
 def _parse_intrinsics(text: str | None) -> np.ndarray | None:

@@ -59,3 +59,17 @@ def test_load_maps_each_submap_to_its_areas_scan_and_crop_is_a_ball_in_the_subma
     assert len(want) > 20 and len(local) == len(want)
     np.testing.assert_allclose(local, points[want] - centroid, atol=1e-9)
     assert colours.dtype == np.float64 and np.array_equal(colours, rgb[want])
+
+
+def test_load_for_reads_the_maps_only_when_the_flow_refinement_draws_them(tmp_path):
+    import ml_collections
+
+    rng = np.random.default_rng(2)
+    write_map(tmp_path, "area_1", rng.normal(size=(30, 3)), rng.integers(0, 256, (30, 3), dtype=np.uint8))
+    config = ml_collections.ConfigDict({"data": {"root": str(tmp_path)},
+                                        "eval": {"flow_refine_rounds": 3, "flow_refine_map": "area_final"}})
+    assert flow_map.load_for(config, ("area_1",)).submap_area.tolist() == [0]
+    config.eval.flow_refine_map = "retrieved"
+    assert flow_map.load_for(config, ("area_1",)) is None
+    config.eval.flow_refine_map, config.eval.flow_refine_rounds = "area", 0
+    assert flow_map.load_for(config, ("area_1",)) is None
