@@ -22,7 +22,9 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
   best of them: `eval.flow_refine_start_rounds=0`) refined by optical flow
   between the query and the retrieved submaps' coloured points rendered from each (`eval.flow_refine_rounds`),
   the refined pose whose drawing agrees best with the query kept: estimates within a few degrees become
-  precise ones. The render-and-compare rounds (`eval.refine_rounds`) are off: with these candidates they
+  precise ones; the winner then goes on for three rounds against the area's whole coloured scan
+  (`eval.flow_refine_final_rounds`, `eval.flow_refine_map`), whose sharper drawing moves the flow's fixed point
+  from ~1.5 deg to ~0.5 deg off the truth. The render-and-compare rounds (`eval.refine_rounds`) are off: with these candidates they
   moved a query or two per seed, either way, at a third of the localizer's time (docs/probes.md, session 15).
 The pixel stage and the KL term stay off (`loss.*_start_step`): on top of this classifier they
 did not move localization (docs/probes.md, session 7).
@@ -83,4 +85,9 @@ def get_config():
     config.eval.flow_refine_start_rounds = 0
     config.eval.flow_refine_shortlist = 128
     config.eval.search_distinct_radius = (1.0, 10.0)
+    # the winner then refined by three more rounds that draw the area's whole coloured scan (<area>/map.npy and
+    # map_rgb.npy, ep2p_jax/flow_map.py) instead of the database's sparse points, kept when its drawing agrees better
+    # (docs/probes.md, session 16: over four benchmark seeds, 324 queries, see there, the model trained as before)
+    config.eval.flow_refine_final_rounds = 3
+    config.eval.flow_refine_map = "area_final"
     return config

@@ -118,7 +118,8 @@ def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
         "loss.patch_loss", "loss.render_pose_blend", "loss.pixel_start_step", "loss.kl_start_step",
         "train.learning_rate", "eval.pnp", "eval.view_prior_scale",
         "eval.search_hypotheses", "eval.search_outlier_mass", "eval.flow_refine_rounds", "eval.flow_refine_starts",
-        "eval.flow_refine_shortlist", "eval.flow_refine_start_rounds", "eval.search_distinct_radius"}
+        "eval.flow_refine_shortlist", "eval.flow_refine_start_rounds", "eval.search_distinct_radius",
+        "eval.flow_refine_final_rounds", "eval.flow_refine_map"}
     assert view["data"]["synthetic_preset"] == "textured" and view["eval"]["pnp"] == "likelihood"
     for ablation in ("eval.pnp=epnp_ransac", "eval.pnp=learned", "eval.flow_refine_rounds=0"):  # one override each
         config_lib.validate(config_lib.apply_overrides(load("synthetic_view"), [ablation]))
