@@ -417,7 +417,8 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     config.eval.flow_refine_rounds = 0
     config.eval.flow_refine_threshold_px = 2.0
     # eval.flow_refine_rounds > 0: the winning candidate (the estimate alone when there are no others), when it kept
-    # all its rounds, refined by this many more (flow_refine.refine_best's final_rounds); 0 = none
+    # all its rounds (drawing an area's map, eval.flow_refine_map="area_final": whatever it kept), refined by this many
+    # more, their pose kept when its drawing agrees at least as well (flow_refine.refine_best's final_rounds); 0 = none
     config.eval.flow_refine_final_rounds = 0
     # their RANSAC threshold in pixels; 0 = eval.flow_refine_threshold_px
     config.eval.flow_refine_final_threshold_px = 0.0
