@@ -17,7 +17,7 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
 - localization by the pose search over the patch distributions (`eval.pnp=likelihood`), the only solver
   these distributions localize with, the view prior at half its learned strength (`eval.view_prior_scale`),
   6,000 minimal samples and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`);
-- the search's estimate and its 16 best distinct hypotheses (`eval.flow_refine_starts`, among 128:
+- the search's estimate and its 32 best distinct hypotheses (`eval.flow_refine_starts`, among 128:
   `eval.flow_refine_shortlist`, (1 m, 10 deg) apart: `eval.search_distinct_radius`; the search refines only the
   best of them: `eval.flow_refine_start_rounds=0`) refined by optical flow
   between the query and the retrieved submaps' coloured points rendered from each (`eval.flow_refine_rounds`),
@@ -77,11 +77,11 @@ def get_config():
     # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: over four benchmark seeds, 324 queries, (1 m, 5 deg)
     # 55 -> 107 and (0.25 m, 2 deg) 8 -> 94 end to end, the model trained as before)
     config.eval.flow_refine_rounds = 3
-    # the first search's 16 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
+    # the first search's 32 (16 in session 15) best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
     # the best of them refined by the search itself), the refined pose whose drawing agrees best with the query kept,
     # and no render-and-compare rounds (docs/probes.md, session 15: over four benchmark seeds, 324 queries, 81 / 116 /
     # 145 against 62 / 94 / 107 at (0.1 m, 1 deg) / (0.25 m, 2 deg) / (1 m, 5 deg), the model trained as before)
-    config.eval.flow_refine_starts = 16
+    config.eval.flow_refine_starts = 32  # 16 until session 16: 129 / 146 / 153 against 135 / 150 / 156 (docs/probes.md)
     config.eval.flow_refine_start_rounds = 0
     config.eval.flow_refine_shortlist = 128
     config.eval.search_distinct_radius = (1.0, 10.0)
