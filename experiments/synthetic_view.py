@@ -81,7 +81,7 @@ def get_config():
     # the best of them refined by the search itself), the refined pose whose drawing agrees best with the query kept,
     # and no render-and-compare rounds (docs/probes.md, session 15: over four benchmark seeds, 324 queries, 81 / 116 /
     # 145 against 62 / 94 / 107 at (0.1 m, 1 deg) / (0.25 m, 2 deg) / (1 m, 5 deg), the model trained as before)
-    config.eval.flow_refine_starts = 32  # 16 until session 16: 129 / 146 / 153 against 135 / 150 / 156 (docs/probes.md)
+    config.eval.flow_refine_starts = 32  # session 16: 135 / 150 / 156 of 324 queries against 129 / 146 / 153 with 16
     config.eval.flow_refine_start_rounds = 0
     config.eval.flow_refine_shortlist = 128
     config.eval.search_distinct_radius = (1.0, 10.0)
