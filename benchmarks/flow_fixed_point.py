@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from _results import error_row, write_results
+from data_prep import common
 from ep2p_jax import database, flow_map, flow_refine, geometry
 from ep2p_jax.data import benchmark
 
@@ -32,9 +33,7 @@ TOP_SUBMAPS, VISIBLE_M = 4, 10.0
 
 def in_view(points: np.ndarray, pose: np.ndarray, K: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
     """bool[N]: the points in front of the camera within VISIBLE_M and inside the image."""
-    camera = points @ pose[:3, :3].T + pose[:3, 3]
-    z = camera[:, 2]
-    uv = camera[:, :2] / np.maximum(z[:, None], 1e-6) * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
+    uv, z = common.project_np(points, pose, K)
     return ((z > 0.1) & (z < VISIBLE_M) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= image_hw[1] - 0.5)
             & (uv[:, 1] >= -0.5) & (uv[:, 1] <= image_hw[0] - 0.5))
 
@@ -60,17 +59,18 @@ def main() -> None:
     kept_rgb = [(db.colours[s][db.valid[s]].astype(np.float64) + 1.0) * 127.5 for s in range(db.size)]
     files = [benchmark.load_submap(path) for path in db.pointcloud_paths]
     files_rgb = [benchmark.load_submap_colours(path, len(p)).astype(np.float64) for path, p in zip(db.pointcloud_paths, files)]
+    scan = area_map.points[0], area_map.colours[0].astype(np.float64)  # world frame; each camera's reach below
+    everything = np.concatenate(kept), np.concatenate(kept_rgb)
     errors = {"retrieved": [], "submap files": [], "all kept points": [], "area map": []}
     start = time.perf_counter()
     for entry in benchmark.read_split(args.root, args.split_dir, args.area, "test")[:args.queries]:
         pixels, K = benchmark.load_image(entry.image_path, image_hw, entry.K)
-        image = np.clip(np.round((pixels + 1.0) * 127.5), 0, 255).astype(np.uint8)
+        image = flow_refine.query_image_u8(pixels)
         truth = entry.pose_cw
         top = np.argsort([-in_view(p, truth, K, image_hw).mean() for p in kept], kind="stable")[:TOP_SUBMAPS]
-        scan = flow_map.crop(area_map, 0, np.zeros(3), radius=np.inf)  # world frame; the camera's reach below
         sources = {"retrieved": (np.concatenate([kept[s] for s in top]), np.concatenate([kept_rgb[s] for s in top])),
                    "submap files": (np.concatenate([files[s] for s in top]), np.concatenate([files_rgb[s] for s in top])),
-                   "all kept points": (np.concatenate(kept), np.concatenate(kept_rgb)),
+                   "all kept points": everything,
                    "area map": scan}
         for name, (points, colours) in sources.items():  # render_points culls; the reach only saves time
             reach = np.linalg.norm(points + truth[:3, :3].T @ truth[:3, 3], axis=1) <= VISIBLE_M + 2.0

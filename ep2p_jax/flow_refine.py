@@ -116,6 +116,11 @@ def render_points(points: np.ndarray, colours: np.ndarray, pose: np.ndarray, K: 
     return Rendering(image, covered, index, uv)
 
 
+def query_image_u8(pixels: np.ndarray) -> np.ndarray:
+    """A query's model input f[H, W, 3] in [-1, 1] (`benchmark.load_image`) as the u8 RGB image the flow reads."""
+    return np.clip(np.round((np.asarray(pixels, np.float32) + 1.0) * 127.5), 0, 255).astype(np.uint8)
+
+
 def local_contrast(image: np.ndarray) -> np.ndarray:
     """u8[H, W, 3] RGB -> u8[H, W]: grey minus its local mean, over its local spread (step 2 above)."""
     grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY).astype(np.float32)

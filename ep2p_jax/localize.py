@@ -323,7 +323,7 @@ def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, quer
     if len(colours) != len(points):
         raise ValueError("eval.flow_refine_rounds needs the database's point colours (a model with "
                          "model.point.colour_features or view_image)")
-    image = np.clip(np.round((np.asarray(query.pixels, np.float32) + 1.0) * 127.5), 0, 255).astype(np.uint8)
+    image = flow_refine.query_image_u8(query.pixels)
     keep = np.flatnonzero(valid)
     points, colours = np.asarray(points[keep], np.float64), (colours[keep] + 1.0) * 127.5
     mode, dense = str(config.eval.flow_refine_map), None

@@ -77,17 +77,16 @@ def get_config():
     # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: over four benchmark seeds, 324 queries, (1 m, 5 deg)
     # 55 -> 107 and (0.25 m, 2 deg) 8 -> 94 end to end, the model trained as before)
     config.eval.flow_refine_rounds = 3
-    # the first search's 32 (16 in session 15) best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
+    # the first search's 32 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
     # the best of them refined by the search itself), the refined pose whose drawing agrees best with the query kept,
-    # and no render-and-compare rounds (docs/probes.md, session 15: over four benchmark seeds, 324 queries, 81 / 116 /
-    # 145 against 62 / 94 / 107 at (0.1 m, 1 deg) / (0.25 m, 2 deg) / (1 m, 5 deg), the model trained as before)
-    config.eval.flow_refine_starts = 32  # session 16: 135 / 150 / 156 of 324 queries against 129 / 146 / 153 with 16
+    # and no render-and-compare rounds (docs/probes.md, sessions 15-16, with the numbers of 16 and 32 candidates)
+    config.eval.flow_refine_starts = 32
     config.eval.flow_refine_start_rounds = 0
     config.eval.flow_refine_shortlist = 128
     config.eval.search_distinct_radius = (1.0, 10.0)
     # the winner then refined by three more rounds that draw the area's whole coloured scan (<area>/map.npy and
     # map_rgb.npy, ep2p_jax/flow_map.py) instead of the database's sparse points, kept when its drawing agrees better
-    # (docs/probes.md, session 16: over four benchmark seeds, 324 queries, see there, the model trained as before)
+    # (docs/probes.md, session 16)
     config.eval.flow_refine_final_rounds = 3
     config.eval.flow_refine_map = "area_final"
     return config

@@ -320,13 +320,16 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
     # eval.pnp=likelihood: the first search's refined starts (appended by likelihood_pose) reach flow_refined
     config.eval.flow_refine_rounds, config.eval.flow_refine_starts = 2, 2
     handed = []
+    maps = []  # make_localize(area_map=) reaches flow_refined as it was given
     monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query_, db_, retrieved, others=None, area_map=None: (
-        handed.append([np.asarray(o).copy() for o in others]) or refined))
+        handed.append([np.asarray(o).copy() for o in others]) or maps.append(area_map) or refined))
     starts = [np.eye(4) * 2.0, np.eye(4) * 3.0]
     monkeypatch.setattr(localize, "likelihood_pose", lambda *args, starts_out=None: (
         starts_out.extend(starts) or (np.asarray(solved, np.float64), 40)))
-    out = localize.make_localize(config, params=None, solver="likelihood")(query, db)
+    area_map = object()
+    out = localize.make_localize(config, params=None, solver="likelihood", area_map=area_map)(query, db)
     assert len(handed) == 1 and len(handed[0]) == 2 and all(np.array_equal(a, b) for a, b in zip(handed[0], starts))
+    assert maps == [area_map]
     np.testing.assert_allclose(out.pose_local, refined)
 
 
