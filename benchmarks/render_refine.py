@@ -2,7 +2,7 @@
 
 Usage:
     python benchmarks/render_refine.py CONFIG --workdir DIR [--step S] [--rounds 3] [--blend 0,0.5,1]
-        [--hypotheses 2000] [--out JSON]
+        [--hypotheses 2000] [--camera_select N] [--view_prior_scale S] [--out JSON]
 
 Each held-out pair of benchmarks/learning.py is one test query against the database submap that
 covers most of its view (registration: retrieval left out). The model's point encoder sees the
@@ -12,7 +12,14 @@ the database uses the submap's own camera. Here:
   oracle      the camera moved a fraction --blend of the way to the query's true pose: top-1 of the
               in-image points at their true patch (how much a better camera helps the classifier),
               and the same at 16 px cells (a finer grid's patch counted right when it lies in the
-              true patch's 16 x 16 px cell: comparable across grids; = top-1 at a 16 px stride);
+              true patch's 16 x 16 px cell: comparable across grids; = top-1 at a 16 px stride); per camera
+              also the pair patch accuracy (the (P + 1)-way argmax over every kept point, as evaluate's
+              pair_patch_accuracy) beside always "not in image", the medians of p(in image) and of
+              p(best patch | in image), the share of points the argmax puts in a patch, the most a threshold
+              on a confidence could add (`metrics.best_threshold_gain`) and what perfect visibility would add;
+  camera select (--camera_select N) N cameras around the own one (--camera_radius), the one whose
+              submap global descriptor lies nearest the query's chosen: its distance to the truth and the
+              classification from it, beside the own camera and the candidate nearest the truth;
   oracle search (--oracle_search) the pose search (within (2 m, 30 deg) of the own camera) from the
               classification at each --blend camera: the pose a better camera's classification gives;
   landscape   (--landscape N) the self-consistency score (the "gain" of a camera under the classifier
@@ -74,13 +81,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data_root", default=None,
                         help="another benchmark (e.g. another seed) in place of the workdir's data.root: the same "
                              "trained model on pairs of a scene it never saw")
+    parser.add_argument("--camera_select", type=int, default=0,
+                        help="N cameras drawn around the own camera (up to --camera_radius, uniform magnitudes, random "
+                             "directions) beside it; the one whose submap global descriptor lies nearest the query's "
+                             "is chosen (no truth used): its distance to the true pose and the classification from it")
+    parser.add_argument("--camera_radius", default="1.5,25", help="m,deg for --camera_select")
+    parser.add_argument("--view_prior_scale", type=float, default=None,
+                        help="eval.view_prior_scale for this probe (default: the workdir config's)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
     import jax
     import jax.numpy as jnp
 
-    from ep2p_jax import compile_cache, geometry, photometric, pose_search
+    from ep2p_jax import compile_cache, geometry, metrics, photometric, pose_search
     from ep2p_jax import localize as localize_lib
     from ep2p_jax.models.ep2p import EP2PLoc
 
@@ -94,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.data_root is not None:
         with config.unlocked():
             config.data.root = args.data_root
+    if args.view_prior_scale is not None:
+        with config.unlocked():
+            config.eval.view_prior_scale = args.view_prior_scale
     params, step = localize_lib.restore_params(args.workdir, config, args.step)
     model = EP2PLoc(config.model)
     image_hw = tuple(config.model.image_hw)
@@ -109,6 +126,12 @@ def main(argv: list[str] | None = None) -> int:
         return jnp.argmax(logits[:, 1:], -1) + 1, jax.nn.log_softmax(logits, -1)
 
     blend = jax.jit(geometry.blend_poses)
+
+    @jax.jit
+    def global_distance(params, pixels, points, valid, colours, view_pose, view_K):
+        image = model.apply(params, pixels, method=EP2PLoc.encode_image)
+        encoding = model.apply(params, points, valid, colours, view_pose, view_K, method=EP2PLoc.encode_points)
+        return jnp.linalg.norm(encoding.global_desc - image.global_desc)
 
     def error(pose, truth):
         if not np.all(np.isfinite(pose)):
@@ -128,12 +151,17 @@ def main(argv: list[str] | None = None) -> int:
     search_errors = [[] for _ in range(args.search_rounds + 1)]
     landscape = []  # per pair: [own, half, true, random...] self-consistency scores
     hits = {b: [0, 0, 0] for b in blends}  # right patch, right 16 px cell, in-image points
+    joint = {b: [0, 0, 0] for b in blends}  # the (P + 1)-way argmax right, always "not in image" right, valid points
+    calibration = {b: [] for b in blends}  # per pair: (p(in image), p(best patch | in image), in image) of kept points
 
     def cell16(label):
         """patch label (1 + row-major index on grid_hw) -> its 16 x 16 px cell (row-major, 16 px stride)."""
         per = max(1, COMPARISON_CELL_PX // model.stride)
         row, col = (label - 1) // grid_hw[1], (label - 1) % grid_hw[1]
         return (row // per) * -(-grid_hw[1] // per) + col // per
+    select_radius = tuple(float(v) for v in args.camera_radius.split(","))
+    select = {"own": [], "chosen": [], "nearest": [], "joint": {"own": [0, 0], "chosen": [0, 0], "nearest": [0, 0]},
+              "top1": {"own": [0, 0], "chosen": [0, 0], "nearest": [0, 0]}, "always_out": [0, 0]}
     round_errors = [[] for _ in range(args.rounds + 1)]
     oracle_errors = {}  # --oracle_search: blend -> [(position m, rotation deg)] per pair
     pairs = 0
@@ -146,10 +174,36 @@ def main(argv: list[str] | None = None) -> int:
         for fraction in blends:
             camera = np.asarray(blend(pair.view_pose.astype(np.float32), pair.query_pose.astype(np.float32),
                                       np.float32(fraction)))
-            best, _ = jax.device_get(classify(*inputs, camera, view_K))
+            best, log_q = jax.device_get(classify(*inputs, camera, view_K))
+            joint[fraction][0] += int(np.sum(np.argmax(log_q[pair.valid], -1) == pair.label[pair.valid]))
+            joint[fraction][1] += int(np.sum(pair.label[pair.valid] == 0))
+            joint[fraction][2] += int(pair.valid.sum())
+            p_in = 1.0 - np.exp(log_q[pair.valid, 0])
+            p_top = np.exp(log_q[pair.valid, 1:].max(-1)) / np.maximum(p_in, 1e-12)
+            top_right = np.argmax(log_q[pair.valid, 1:], -1) + 1 == pair.label[pair.valid]
+            calibration[fraction].append(np.stack([p_in, p_top, pair.label[pair.valid] > 0, top_right], -1))
             hits[fraction][0] += int(np.sum(best[pair.inside] == pair.label[pair.inside]))
             hits[fraction][1] += int(np.sum(cell16(best[pair.inside]) == cell16(pair.label[pair.inside])))
             hits[fraction][2] += int(pair.inside.sum())
+        if args.camera_select:
+            rng = np.random.default_rng(7919 + pairs)
+            own = np.asarray(pair.view_pose, np.float64)
+            cameras = [own] + [around(own, select_radius[0], select_radius[1], rng) for _ in range(args.camera_select)]
+            dist = [float(global_distance(*inputs, c.astype(np.float32), view_K)) for c in cameras]
+            errs = [error(c, pair.query_pose) for c in cameras]
+            picks = {"own": 0, "chosen": int(np.argmin(dist)),
+                     "nearest": int(np.argmin([e[0] / 1.0 + e[1] / 10.0 for e in errs]))}
+            for name, index in picks.items():
+                select[name].append(errs[index])
+                _, log_q = jax.device_get(classify(*inputs, cameras[index].astype(np.float32), view_K))
+                v = pair.valid
+                select["joint"][name][0] += int(np.sum(np.argmax(log_q[v], -1) == pair.label[v]))
+                select["joint"][name][1] += int(v.sum())
+                inside = pair.inside
+                select["top1"][name][0] += int(np.sum(np.argmax(log_q[inside, 1:], -1) + 1 == pair.label[inside]))
+                select["top1"][name][1] += int(inside.sum())
+            select["always_out"][0] += int(np.sum(pair.label[pair.valid] == 0))
+            select["always_out"][1] += int(pair.valid.sum())
         if args.oracle_search:  # the pose search from the classification at each oracle camera
             valid_ = np.flatnonzero(pair.valid)
             for fraction in blends:
@@ -222,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
 
     oracle = {f"{b:g}": 100.0 * h[0] / max(h[2], 1) for b, h in hits.items()}
     oracle_16px = {f"{b:g}": 100.0 * h[1] / max(h[2], 1) for b, h in hits.items()}
+    oracle_joint = {f"{b:g}": 100.0 * j[0] / max(j[2], 1) for b, j in joint.items()}
+    joint_baseline = 100.0 * next(iter(joint.values()))[1] / max(next(iter(joint.values()))[2], 1)
     summary = None
     if landscape:
         table_ = np.array(landscape)
@@ -239,6 +295,50 @@ def main(argv: list[str] | None = None) -> int:
     print("oracle camera (fraction of the way to the true pose) -> top-1 in image: "
           + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle.items())
           + f" (patches of {model.stride} px; at 16 px cells: " + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle_16px.items()) + ")")
+    print("oracle camera -> pair patch accuracy (the (P + 1)-way argmax, every kept point): "
+          + ", ".join(f"{b}: {v:.2f} %" for b, v in oracle_joint.items())
+          + f" (always \"not in image\": {joint_baseline:.2f} %)")
+    calibration_summary = {}
+    for b, chunks in calibration.items():
+        table_ = np.concatenate(chunks) if chunks else np.zeros((0, 3))
+        inside_ = table_[:, 2] > 0
+        calibration_summary[f"{b:g}"] = {
+            "p_in_median_in_image": float(np.median(table_[inside_, 0])) if inside_.any() else float("nan"),
+            "p_in_median_out": float(np.median(table_[~inside_, 0])) if (~inside_).any() else float("nan"),
+            "p_top_median_in_image": float(np.median(table_[inside_, 1])) if inside_.any() else float("nan"),
+            "p_top_p99_in_image": float(np.quantile(table_[inside_, 1], 0.99)) if inside_.any() else float("nan"),
+            "share_assigned_a_patch": 100.0 * float(np.mean(table_[:, 0] * table_[:, 1] > 1.0 - table_[:, 0]))}
+        # the best any threshold on one confidence can add over always "not in image" (metrics.best_threshold_gain)
+        for name, score in (("p_joint", table_[:, 0] * table_[:, 1]), ("p_top", table_[:, 1]), ("p_in", table_[:, 0])):
+            gain, assigned = metrics.best_threshold_gain(score, table_[:, 2] > 0, table_[:, 3] > 0)
+            calibration_summary[f"{b:g}"][f"best_threshold_gain_points_{name}"] = 100.0 * gain / max(len(table_), 1)
+            calibration_summary[f"{b:g}"][f"best_threshold_assigned_pct_{name}"] = 100.0 * assigned / max(len(table_), 1)
+        calibration_summary[f"{b:g}"]["ceiling_points"] = 100.0 * float(np.sum(table_[:, 3])) / max(len(table_), 1)
+        print(f"blend {b:g}: the best threshold on p_in x p_top assigns "
+              f"{calibration_summary[f'{b:g}']['best_threshold_assigned_pct_p_joint']:.1f} % of the points, "
+              f"+{calibration_summary[f'{b:g}']['best_threshold_gain_points_p_joint']:.2f} points "
+              f"(on p_top +{calibration_summary[f'{b:g}']['best_threshold_gain_points_p_top']:.2f}, on p_in "
+              f"+{calibration_summary[f'{b:g}']['best_threshold_gain_points_p_in']:.2f}); perfect visibility "
+              f"+{calibration_summary[f'{b:g}']['ceiling_points']:.2f}")
+        print(f"blend {b:g}: p(in image) median {calibration_summary[f'{b:g}']['p_in_median_in_image']:.3f} in image / "
+              f"{calibration_summary[f'{b:g}']['p_in_median_out']:.3f} out; p(best patch | in) median "
+              f"{calibration_summary[f'{b:g}']['p_top_median_in_image']:.3f}, 99th pct "
+              f"{calibration_summary[f'{b:g}']['p_top_p99_in_image']:.3f}; points the argmax puts in a patch "
+              f"{calibration_summary[f'{b:g}']['share_assigned_a_patch']:.2f} %")
+    select_summary = None
+    if args.camera_select:
+        select_summary = {"cameras": args.camera_select, "radius": select_radius,
+                          "pair_patch_accuracy_always_not_in_image": 100.0 * select["always_out"][0] / max(select["always_out"][1], 1)}
+        for name in ("own", "chosen", "nearest"):
+            e = np.array(select[name])
+            select_summary[name] = {"median_position_m": float(np.median(e[:, 0])), "median_rotation_deg": float(np.median(e[:, 1])),
+                                    "pair_patch_accuracy": 100.0 * select["joint"][name][0] / max(select["joint"][name][1], 1),
+                                    "top1_in_image": 100.0 * select["top1"][name][0] / max(select["top1"][name][1], 1)}
+            print(f"camera {name}: median {select_summary[name]['median_position_m']:.2f} m, "
+                  f"{select_summary[name]['median_rotation_deg']:.1f} deg from the truth; pair patch accuracy "
+                  f"{select_summary[name]['pair_patch_accuracy']:.2f} % (always out "
+                  f"{select_summary['pair_patch_accuracy_always_not_in_image']:.2f} %), top-1 in image "
+                  f"{select_summary[name]['top1_in_image']:.2f} %")
     if summary:
         print(f"self-consistency: true > own camera {summary['true_above_own_pct']:.1f} %, halfway > own "
               f"{summary['half_above_own_pct']:.1f} %, true > all {args.landscape} random cameras as far as the own one "
@@ -257,11 +357,12 @@ def main(argv: list[str] | None = None) -> int:
         print_rounds(search_rows)
     result = {"workdir": os.path.abspath(args.workdir), "step": step, "pairs": pairs, "oracle_top1_in_image": oracle,
               "oracle_top1_in_image_16px_cells": oracle_16px, "patch_px": model.stride,
+              "oracle_pair_patch_accuracy": oracle_joint, "pair_patch_accuracy_always_not_in_image": joint_baseline,
               "rounds": rows, "hypotheses": args.hypotheses, "candidates": args.candidates,
               "prior_radius": PRIOR_RADIUS, "select": args.select, "shrink": args.shrink,
               "landscape": summary, "random_search": search_rows, "search_samples": args.search_samples,
               "contrast": args.contrast, "data_root": config.data.root, "searches_per_round": args.searches_per_round,
-              "oracle_search": oracle_rows,
+              "oracle_search": oracle_rows, "camera_select": select_summary, "calibration": calibration_summary,
               "pair_errors": [[[round(e[0], 4), round(e[1], 3)] for e in errors] for errors in round_errors],
               "seconds": time.perf_counter() - start}
     name = os.path.basename(os.path.normpath(args.workdir))

@@ -94,6 +94,27 @@ def roc_auc(score: np.ndarray, positive: np.ndarray) -> float:
     return float((ranks[positive].sum() - num_pos * (num_pos + 1) / 2.0) / (num_pos * num_neg))
 
 
+def best_threshold_gain(score: np.ndarray, in_image: np.ndarray, top_right: np.ndarray) -> tuple[float, int]:
+    """The most a confidence threshold can add to the (P + 1)-way accuracy over always "not in image".
+
+    Each point above the threshold takes its best patch instead of class 0: +1 when that patch is its label
+    (top_right, which implies in_image), -1 when it lies outside the image (class 0 was right), 0 for an
+    in-image point at a wrong patch. score f[N] (higher = assigned first), in_image / top_right bool[N].
+    Returns (the best net gain in points, >= 0 (assigning nothing), and how many points it assigns, the fewest
+    among equal gains; ties in score are assigned together)."""
+    score, in_image, top_right = (np.asarray(a).reshape(-1) for a in (score, in_image, top_right))
+    if score.size == 0:
+        return 0.0, 0
+    order = np.argsort(-score, kind="stable")
+    gain = np.cumsum(np.where(top_right[order], 1.0, np.where(in_image[order], 0.0, -1.0)))
+    # a threshold cannot split equal scores: only the last index of each run of ties is a cut
+    ends = np.flatnonzero(np.append(score[order][1:] != score[order][:-1], True))
+    best = int(ends[np.argmax(gain[ends])])
+    if gain[best] <= 0:
+        return 0.0, 0
+    return float(gain[best]), best + 1
+
+
 def ratio(correct: int, counted: int) -> float:
     """Percent, 0 when nothing was counted."""
     return 100.0 * correct / counted if counted else 0.0

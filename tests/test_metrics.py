@@ -76,3 +76,31 @@ def test_roc_auc_equals_the_pairwise_count_with_ties():
     assert metrics.roc_auc(score, positive) == pytest.approx(pairs / (len(pos) * len(neg)), abs=1e-12)
     assert metrics.roc_auc(np.arange(4.0), np.array([0, 0, 1, 1], bool)) == 1.0
     assert math.isnan(metrics.roc_auc(np.arange(3.0), np.zeros(3, bool)))
+
+
+def test_best_threshold_gain_against_every_threshold():
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        n = int(rng.integers(1, 40))
+        score = rng.integers(0, 6, n).astype(float)  # ties on purpose
+        in_image = rng.random(n) < 0.6
+        top_right = in_image & (rng.random(n) < 0.4)
+        brute, brute_count = 0.0, 0
+        for cut in np.unique(score)[::-1]:  # assign every point scoring >= cut; equal gains: the fewest points
+            chosen = score >= cut
+            gain = float(np.sum(top_right[chosen]) - np.sum(~in_image[chosen]))
+            if gain > brute:
+                brute, brute_count = gain, int(chosen.sum())
+        gain, count = metrics.best_threshold_gain(score, in_image, top_right)
+        assert gain == brute
+        if brute > 0:
+            assert count == brute_count
+        else:
+            assert count == 0
+
+
+def test_best_threshold_gain_nothing_to_gain():
+    # every confident point lies outside the image: assigning none is best
+    assert metrics.best_threshold_gain(np.array([3.0, 2.0]), np.array([False, True]), np.array([False, False])) == (0.0, 0)
+    assert metrics.best_threshold_gain(np.array([]), np.array([], bool), np.array([], bool)) == (0.0, 0)
+    assert metrics.best_threshold_gain(np.array([1.0, 0.5]), np.array([True, False]), np.array([True, False])) == (1.0, 1)
