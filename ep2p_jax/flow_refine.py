@@ -59,11 +59,13 @@ class Rendering(NamedTuple):
 
 class FlowRefinement(NamedTuple):
     """pose f64[4, 4] (the last kept round's; the start when none was kept), rounds i = kept rounds,
-    inlier_fraction f = the last kept round's RANSAC inliers over its correspondences (0 when none)."""
+    inlier_fraction f = the last kept round's RANSAC inliers over its correspondences (0 when none),
+    inliers i = their number (0 when none): the support of `pose`."""
 
     pose: np.ndarray
     rounds: int
     inlier_fraction: float
+    inliers: int = 0
 
 
 def _check(points: np.ndarray, colours: np.ndarray, K: np.ndarray) -> None:
@@ -181,7 +183,7 @@ def refine_pose(pose: np.ndarray, points: np.ndarray, colours: np.ndarray, image
         metres, degrees = geometry.pose_errors_f64(found, result.pose)
         if metres > MAX_STEP[0] or degrees > MAX_STEP[1]:
             break
-        result = FlowRefinement(found, index + 1, inliers / len(view.seen))
+        result = FlowRefinement(found, index + 1, inliers / len(view.seen), int(inliers))
     return result
 
 
@@ -230,5 +232,5 @@ def refine_best(starts: list[np.ndarray], points: np.ndarray, colours: np.ndarra
                            threshold_px if final_threshold_px is None else final_threshold_px)
         if more.rounds > 0 and (rendering_agreement(more.pose, final_points, final_colours, image, K)
                                 >= rendering_agreement(winner.pose, final_points, final_colours, image, K)):
-            winner = FlowRefinement(more.pose, winner.rounds + more.rounds, more.inlier_fraction)
+            winner = FlowRefinement(more.pose, winner.rounds + more.rounds, more.inlier_fraction, more.inliers)
     return winner, best

@@ -62,8 +62,9 @@ class LocalizeOutput(NamedTuple):
     pose: jax.Array  # f32[4, 4] world T_cw (NaN when < MIN_CORRESPONDENCES correspondences)
     pose_local: jax.Array  # f32[4, 4] T_cw in the frame of the anchor's centroid (x - centroid)
     retrieved: jax.Array  # i32[k] database indices by increasing distance; anchor = retrieved[0]
-    inliers: jax.Array  # i32[] correspondences reprojecting within INLIER_THRESHOLD_PX (the solver's pose,
-    #                     before eval.flow_refine_rounds; eval.pnp=likelihood: points at their likeliest class)
+    inliers: jax.Array  # i32[] correspondences reprojecting within INLIER_THRESHOLD_PX (the solver's pose;
+    #                     eval.pnp=likelihood: points at their likeliest class); when eval.flow_refine_rounds kept a
+    #                     round, the flow's RANSAC inliers of the pose returned
     cost: jax.Array  # f32[] PnP cost at the solution (NaN for epnp_ransac; the solver's pose, likewise)
     success: jax.Array  # bool[] solver converged, well conditioned, >= MIN_SUCCESS_INLIERS inliers
     num_correspondences: jax.Array  # i32[]
@@ -311,9 +312,10 @@ def likelihood_pose(config: ml_collections.ConfigDict, out: LocalizeOutput, db: 
 
 def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, query: Query,
                  db: database_lib.DatabaseArrays, retrieved: np.ndarray, others: list | None = None,
-                 area_map: flow_map_lib.FlowMap | None = None) -> np.ndarray:
+                 area_map: flow_map_lib.FlowMap | None = None) -> flow_refine.FlowRefinement:
     """eval.flow_refine_rounds: the estimate (anchor frame) refined by optical flow between the query and the
-    retrieved submaps' coloured points rendered from it (`flow_refine.refine_pose`): f64[4, 4]. others: more
+    retrieved submaps' coloured points rendered from it (`flow_refine.refine_pose`): the winning
+    `FlowRefinement` (pose f64[4, 4] in the anchor frame, its kept rounds and RANSAC inliers). others: more
     candidate poses (eval.flow_refine_starts), each refined too; the refined pose whose drawing agrees best
     with the query wins (`flow_refine.refine_best`). area_map: the areas' dense maps, drawn instead of the
     retrieved points as eval.flow_refine_map says (every round: "area"; the winner's final rounds: "area_final")
@@ -340,7 +342,7 @@ def flow_refined(config: ml_collections.ConfigDict, pose_local: np.ndarray, quer
                                          int(config.eval.flow_refine_final_rounds),
                                          float(config.eval.flow_refine_final_threshold_px
                                                or config.eval.flow_refine_threshold_px), dense)
-    return refined.pose
+    return refined
 
 
 def make_reclassify(model: EP2PLoc) -> Callable:
@@ -570,7 +572,10 @@ def make_localize(config: ml_collections.ConfigDict, params, solver: str | None 
             pose_local, inliers = epnp_ransac(out.x2d, out.x3d, out.match_valid, np.asarray(query.K),
                                               float(config.eval.ransac_threshold_px))
         if flow_rounds > 0:
-            pose_local = flow_refined(config, pose_local, query, db, out.retrieved, others, area_map)
+            refined = flow_refined(config, pose_local, query, db, out.retrieved, others, area_map)
+            pose_local = refined.pose
+            if refined.rounds > 0:  # the pose returned is the flow's solve: its RANSAC inliers are its support
+                inliers = refined.inliers
         anchor = int(out.retrieved[0])
         centroid = np.asarray(db.centroid_hi[anchor], np.float64) + np.asarray(db.centroid_lo[anchor], np.float64)
         success = bool(np.all(np.isfinite(pose_local)) and inliers >= MIN_SUCCESS_INLIERS)

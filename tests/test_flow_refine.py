@@ -168,13 +168,18 @@ def test_localize_refines_the_anchor_frame_estimate_on_the_retrieved_points(scen
     start_world = photometric.perturbed(TRUTH, 0.15, 3.0, np.random.default_rng(7))
     start_local = geometry.pose_in_frame_f64(start_world, anchor)
     query = localize.Query(jnp.asarray(image / 127.5 - 1.0, jnp.float32), jnp.asarray(K, jnp.float32))
-    got = localize.flow_refined(config, start_local, query, db, retrieved)
+    refinement = localize.flow_refined(config, start_local, query, db, retrieved)
+    got = refinement.pose
     hi, lo = np.asarray(db.centroid_hi), np.asarray(db.centroid_lo)
     offset = (hi[0] - hi[1]) + (lo[0] - lo[1])  # float32, as the offsets between submaps are formed
     gathered = np.concatenate([local[1][valid[1]], local[0][valid[0]] + offset])
     stored = (np.concatenate([rgb[1][valid[1]], rgb[0][valid[0]]]).astype(np.float32) + 1.0) * 127.5  # f16 colours
-    want = flow_refine.refine_pose(start_local, gathered, stored, image, K, rounds=2).pose
-    np.testing.assert_allclose(got, want, atol=1e-6)
+    want = flow_refine.refine_pose(start_local, gathered, stored, image, K, rounds=2)
+    np.testing.assert_allclose(got, want.pose, atol=1e-6)
+    # the refinement's support travels with it: kept rounds and the last round's RANSAC inliers
+    assert refinement.rounds == want.rounds == 2 and refinement.inliers == want.inliers
+    seen = want.inliers / want.inlier_fraction  # the last round's correspondences: a whole number, enough of them
+    assert want.inliers > 0 and abs(seen - round(seen)) < 1e-6 and seen >= flow_refine.MIN_SEEN
     error = geometry.pose_errors_f64(geometry.pose_in_frame_f64(got, -anchor), TRUTH)
     assert error[0] < 0.03 and error[1] < 0.5, error
     no_colours = db._replace(colours=jnp.zeros((2, 0, 3), jnp.float16))
@@ -224,20 +229,20 @@ def test_flow_refined_draws_the_areas_map_in_every_round_or_in_the_final_rounds_
     crop_points, crop_colours = flow_map.crop(area_map, 1, anchor)
     assert len(crop_points) > 1000
     config.eval.flow_refine_map = "retrieved"
-    plain = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map)
+    plain = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map).pose
     config.eval.flow_refine_map = "area"
-    got = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map)
+    got = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map).pose
     want = flow_refine.refine_pose(start, crop_points, crop_colours, image, K, rounds=3)
     np.testing.assert_allclose(got, want.pose, atol=1e-6)
     assert not np.allclose(got, plain, atol=1e-4)
-    np.testing.assert_allclose(localize.flow_refined(config, start, query, db, retrieved), plain, atol=1e-12)
+    np.testing.assert_allclose(localize.flow_refined(config, start, query, db, retrieved).pose, plain, atol=1e-12)
     no_map = area_map._replace(submap_area=np.array([0, -1], np.int32))  # the anchor (submap 1) has none
-    np.testing.assert_allclose(localize.flow_refined(config, start, query, db, retrieved, area_map=no_map), plain,
+    np.testing.assert_allclose(localize.flow_refined(config, start, query, db, retrieved, area_map=no_map).pose, plain,
                                atol=1e-12)
     config.eval.flow_refine_map = "area_final"
-    got = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map)
+    got = localize.flow_refined(config, start, query, db, retrieved, area_map=area_map).pose
     config.eval.flow_refine_final_rounds, config.eval.flow_refine_map = 0, "retrieved"
-    first = localize.flow_refined(config, start, query, db, retrieved)
+    first = localize.flow_refined(config, start, query, db, retrieved).pose
     want = flow_refine.refine_pose(first, crop_points, crop_colours, image, K, rounds=2)
     assert want.rounds == 2
     np.testing.assert_allclose(got, want.pose, atol=1e-6)
@@ -277,7 +282,9 @@ def test_refine_pose_keeps_no_round_that_fails_its_tests(scene, monkeypatch):
 
 def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_test(monkeypatch):
     """make_localize with eval.flow_refine_rounds > 0: the learned solver's output is refined on the host too
-    (pose and pose_local replaced, success still needing the solver's own flag); with 0 it is returned as is."""
+    (pose and pose_local replaced, success still needing the solver's own flag; inliers and success read from
+    the flow's RANSAC inliers when it kept a round, from the solver's when it kept none); with 0 it is returned
+    as is."""
     import os
 
     from ep2p_jax import config as config_lib
@@ -287,6 +294,7 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
     solved[2, 3] = 3.0
     refined = np.eye(4)
     refined[0, 3] = 0.25
+    flow_inliers = [120]  # the flow's support for the pose it returns (0 rounds kept: the start, unsupported)
 
     def core_output(success):
         nothing = np.zeros(0, np.float32)
@@ -299,7 +307,8 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
     seen = []
     monkeypatch.setattr(localize, "_check_inputs", lambda *args: None)
     monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query, db, retrieved, others=None, area_map=None: (
-        seen.append((np.asarray(pose).copy(), np.asarray(retrieved).copy())) or refined))
+        seen.append((np.asarray(pose).copy(), np.asarray(retrieved).copy()))
+        or flow_refine.FlowRefinement(refined, 2, 0.5, flow_inliers[0])))
     centroid = np.array([[1.0, 2.0, 3.0], [5.0, -1.0, 0.5]], np.float32)
     db = types.SimpleNamespace(centroid_hi=centroid, centroid_lo=np.zeros_like(centroid))
     query = localize.Query(np.zeros((*config.model.image_hw, 3), np.float32), K)
@@ -312,7 +321,17 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
         np.testing.assert_allclose(out.pose_local, refined)
         np.testing.assert_allclose(out.pose, geometry.pose_in_frame_f64(refined, -centroid[1].astype(np.float64)),
                                    atol=1e-6)
-        assert bool(out.success) == success and int(out.inliers) == 40
+        assert bool(out.success) == success and int(out.inliers) == 120
+    monkeypatch.setattr(localize, "_core", lambda config_, solver: (lambda params, query, db_: core_output(True)))
+    flow_inliers[0] = 4  # fewer than localize.MIN_SUCCESS_INLIERS: no success though the solver succeeded
+    out = localize.make_localize(config, params=None, solver="learned")(query, db)
+    assert not bool(out.success) and int(out.inliers) == 4
+    # a refinement that kept no round returns its start: the solver's inliers and success stand
+    monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query, db, retrieved, others=None, area_map=None: (
+        flow_refine.FlowRefinement(np.asarray(pose, np.float64), 0, 0.0)))
+    out = localize.make_localize(config, params=None, solver="learned")(query, db)
+    assert bool(out.success) and int(out.inliers) == 40
+    np.testing.assert_allclose(out.pose_local, solved)
     config.eval.flow_refine_rounds = 0
     count = len(seen)
     out = localize.make_localize(config, params=None, solver="learned")(query, db)
@@ -322,7 +341,8 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
     handed = []
     maps = []  # make_localize(area_map=) reaches flow_refined as it was given
     monkeypatch.setattr(localize, "flow_refined", lambda config_, pose, query_, db_, retrieved, others=None, area_map=None: (
-        handed.append([np.asarray(o).copy() for o in others]) or maps.append(area_map) or refined))
+        handed.append([np.asarray(o).copy() for o in others]) or maps.append(area_map)
+        or flow_refine.FlowRefinement(refined, 2, 0.5, 300)))
     starts = [np.eye(4) * 2.0, np.eye(4) * 3.0]
     monkeypatch.setattr(localize, "likelihood_pose", lambda *args, starts_out=None: (
         starts_out.extend(starts) or (np.asarray(solved, np.float64), 40)))
@@ -331,6 +351,9 @@ def test_make_localize_refines_any_solver_and_keeps_the_learned_solvers_success_
     assert len(handed) == 1 and len(handed[0]) == 2 and all(np.array_equal(a, b) for a, b in zip(handed[0], starts))
     assert maps == [area_map]
     np.testing.assert_allclose(out.pose_local, refined)
+    # the pose search's own agreement (40 here; 0 for a classifier whose argmax is "not in image" everywhere)
+    # gives way to the flow's support of the pose returned
+    assert int(out.inliers) == 300 and bool(out.success)
 
 
 def test_rendering_agreement_is_the_correlation_of_the_drawn_pixels_and_peaks_at_the_truth(scene):
