@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from ep2p_jax import compile_cache, geometry, metrics, photometric, pose_search
+    from ep2p_jax import compile_cache, evaluate, geometry, metrics, photometric, pose_search
     from ep2p_jax import localize as localize_lib
     from ep2p_jax.models.ep2p import EP2PLoc
 
@@ -151,8 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     search_errors = [[] for _ in range(args.search_rounds + 1)]
     landscape = []  # per pair: [own, half, true, random...] self-consistency scores
     hits = {b: [0, 0, 0] for b in blends}  # right patch, right 16 px cell, in-image points
-    joint = {b: [0, 0, 0] for b in blends}  # the (P + 1)-way argmax right, always "not in image" right, valid points
-    calibration = {b: [] for b in blends}  # per pair: (p(in image), p(best patch | in image), in image) of kept points
+    joint = {b: [] for b in blends}  # per pair: evaluate.pair_statistics of the classification from that camera
+    calibration = {b: [] for b in blends}  # per pair: (p(in image), p(best patch | in image), in image, best patch right)
 
     def cell16(label):
         """patch label (1 + row-major index on grid_hw) -> its 16 x 16 px cell (row-major, 16 px stride)."""
@@ -160,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         row, col = (label - 1) // grid_hw[1], (label - 1) % grid_hw[1]
         return (row // per) * -(-grid_hw[1] // per) + col // per
     select_radius = tuple(float(v) for v in args.camera_radius.split(","))
-    select = {"own": [], "chosen": [], "nearest": [], "joint": {"own": [0, 0], "chosen": [0, 0], "nearest": [0, 0]},
-              "top1": {"own": [0, 0], "chosen": [0, 0], "nearest": [0, 0]}, "always_out": [0, 0]}
+    select = {name: {"errors": [], "stats": []} for name in ("own", "chosen", "nearest")}  # pose errors, pair_statistics
     round_errors = [[] for _ in range(args.rounds + 1)]
     oracle_errors = {}  # --oracle_search: blend -> [(position m, rotation deg)] per pair
     pairs = 0
@@ -175,13 +174,11 @@ def main(argv: list[str] | None = None) -> int:
             camera = np.asarray(blend(pair.view_pose.astype(np.float32), pair.query_pose.astype(np.float32),
                                       np.float32(fraction)))
             best, log_q = jax.device_get(classify(*inputs, camera, view_K))
-            joint[fraction][0] += int(np.sum(np.argmax(log_q[pair.valid], -1) == pair.label[pair.valid]))
-            joint[fraction][1] += int(np.sum(pair.label[pair.valid] == 0))
-            joint[fraction][2] += int(pair.valid.sum())
+            joint[fraction].append(evaluate.pair_statistics(log_q, pair.label, pair.valid))
             p_in = 1.0 - np.exp(log_q[pair.valid, 0])
             p_top = np.exp(log_q[pair.valid, 1:].max(-1)) / np.maximum(p_in, 1e-12)
-            top_right = np.argmax(log_q[pair.valid, 1:], -1) + 1 == pair.label[pair.valid]
-            calibration[fraction].append(np.stack([p_in, p_top, pair.label[pair.valid] > 0, top_right], -1))
+            label = pair.label[pair.valid]
+            calibration[fraction].append(np.stack([p_in, p_top, label > 0, best[pair.valid] == label], -1))
             hits[fraction][0] += int(np.sum(best[pair.inside] == pair.label[pair.inside]))
             hits[fraction][1] += int(np.sum(cell16(best[pair.inside]) == cell16(pair.label[pair.inside])))
             hits[fraction][2] += int(pair.inside.sum())
@@ -194,16 +191,9 @@ def main(argv: list[str] | None = None) -> int:
             picks = {"own": 0, "chosen": int(np.argmin(dist)),
                      "nearest": int(np.argmin([e[0] / 1.0 + e[1] / 10.0 for e in errs]))}
             for name, index in picks.items():
-                select[name].append(errs[index])
                 _, log_q = jax.device_get(classify(*inputs, cameras[index].astype(np.float32), view_K))
-                v = pair.valid
-                select["joint"][name][0] += int(np.sum(np.argmax(log_q[v], -1) == pair.label[v]))
-                select["joint"][name][1] += int(v.sum())
-                inside = pair.inside
-                select["top1"][name][0] += int(np.sum(np.argmax(log_q[inside, 1:], -1) + 1 == pair.label[inside]))
-                select["top1"][name][1] += int(inside.sum())
-            select["always_out"][0] += int(np.sum(pair.label[pair.valid] == 0))
-            select["always_out"][1] += int(pair.valid.sum())
+                select[name]["errors"].append(errs[index])
+                select[name]["stats"].append(evaluate.pair_statistics(log_q, pair.label, pair.valid))
         if args.oracle_search:  # the pose search from the classification at each oracle camera
             valid_ = np.flatnonzero(pair.valid)
             for fraction in blends:
@@ -276,8 +266,9 @@ def main(argv: list[str] | None = None) -> int:
 
     oracle = {f"{b:g}": 100.0 * h[0] / max(h[2], 1) for b, h in hits.items()}
     oracle_16px = {f"{b:g}": 100.0 * h[1] / max(h[2], 1) for b, h in hits.items()}
-    oracle_joint = {f"{b:g}": 100.0 * j[0] / max(j[2], 1) for b, j in joint.items()}
-    joint_baseline = 100.0 * next(iter(joint.values()))[1] / max(next(iter(joint.values()))[2], 1)
+    joint_rates = {f"{b:g}": evaluate.pair_accuracies(config, stats) for b, stats in joint.items()}
+    oracle_joint = {b: r.get("pair_patch_accuracy", float("nan")) for b, r in joint_rates.items()}
+    joint_baseline = next(iter(joint_rates.values())).get("pair_patch_accuracy_always_not_in_image", float("nan"))
     summary = None
     if landscape:
         table_ = np.array(landscape)
@@ -300,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
           + f" (always \"not in image\": {joint_baseline:.2f} %)")
     calibration_summary = {}
     for b, chunks in calibration.items():
-        table_ = np.concatenate(chunks) if chunks else np.zeros((0, 3))
+        table_ = np.concatenate(chunks) if chunks else np.zeros((0, 4))
         inside_ = table_[:, 2] > 0
         calibration_summary[f"{b:g}"] = {
             "p_in_median_in_image": float(np.median(table_[inside_, 0])) if inside_.any() else float("nan"),
@@ -327,13 +318,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{calibration_summary[f'{b:g}']['share_assigned_a_patch']:.2f} %")
     select_summary = None
     if args.camera_select:
-        select_summary = {"cameras": args.camera_select, "radius": select_radius,
-                          "pair_patch_accuracy_always_not_in_image": 100.0 * select["always_out"][0] / max(select["always_out"][1], 1)}
-        for name in ("own", "chosen", "nearest"):
-            e = np.array(select[name])
+        select_summary = {"cameras": args.camera_select, "radius": select_radius}
+        for name, picked in select.items():
+            e, rates = np.array(picked["errors"]).reshape(-1, 2), evaluate.pair_accuracies(config, picked["stats"])
+            select_summary["pair_patch_accuracy_always_not_in_image"] = rates.get(
+                "pair_patch_accuracy_always_not_in_image", float("nan"))
             select_summary[name] = {"median_position_m": float(np.median(e[:, 0])), "median_rotation_deg": float(np.median(e[:, 1])),
-                                    "pair_patch_accuracy": 100.0 * select["joint"][name][0] / max(select["joint"][name][1], 1),
-                                    "top1_in_image": 100.0 * select["top1"][name][0] / max(select["top1"][name][1], 1)}
+                                    "pair_patch_accuracy": rates.get("pair_patch_accuracy", float("nan")),
+                                    "top1_in_image": rates.get("pair_patch_accuracy_in_image", float("nan"))}
             print(f"camera {name}: median {select_summary[name]['median_position_m']:.2f} m, "
                   f"{select_summary[name]['median_rotation_deg']:.1f} deg from the truth; pair patch accuracy "
                   f"{select_summary[name]['pair_patch_accuracy']:.2f} % (always out "
