@@ -27,6 +27,7 @@ def measure(config_name: str, steps: int) -> dict:
     from ep2p_jax import config as config_lib
     from ep2p_jax import train
     from ep2p_jax.data import batching
+    from ep2p_jax.models import ep2p
 
     config = config_lib.load_config_file(os.path.join(REPO, "experiments", f"{config_name}.py"))
     config.train.num_devices = 1
@@ -36,6 +37,8 @@ def measure(config_name: str, steps: int) -> dict:
                                        tuple(config.model.image_hw), config.model.num_points,
                                        config.data.visible_distance, config.data.positive_min_coverage,
                                        splits=tuple(config.data.train_splits))
+    if ep2p.renders_scan(config.model):
+        data = batching.with_scans(data, config.data.root, int(config.model.point.view_scan_points))
     mesh = train.make_mesh(1)
     model, optimizer, state = train.create_state(config, jax.random.PRNGKey(0))
     state = train.replicate(state, mesh)

@@ -18,6 +18,7 @@ from ep2p_jax.atomic_io import atomic_write_text
 
 OVERRIDE_PREFIX = "--config."
 FLOW_MAPS = ("retrieved", "area", "area_final")  # eval.flow_refine_map
+VIEW_IMAGE_SOURCES = ("submap", "scan")  # model.point.view_image_source
 
 
 def load_config_file(path: str | os.PathLike) -> ml_collections.ConfigDict:
@@ -219,6 +220,14 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "at most the first search's shortlist (eval.flow_refine_shortlist, or eval.search_shortlist when that is 0: "
          "the starts are chosen among it)")
     point = config.model.point
+    need(point.view_image_source in VIEW_IMAGE_SOURCES, "model.point.view_image_source", f"one of {VIEW_IMAGE_SOURCES}")
+    need(point.view_image_source == "submap" or point.view_image, "model.point.view_image_source",
+         "'submap' unless model.point.view_image is on (nothing is rendered otherwise)")
+    need(int(point.view_scan_points) >= 1, "model.point.view_scan_points", "an integer >= 1 (scan points per view)")
+    need(int(point.view_render_cell) >= 1, "model.point.view_render_cell", "an integer >= 1 (pixels per rendered cell)")
+    need(point.view_image_source == "submap" or int(config.eval.refine_rounds) == 0, "eval.refine_rounds",
+         "0 with model.point.view_image_source='scan' (the render-and-compare rounds re-encode the database's kept "
+         "points, which hold no scan)")
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
     need(int(point.view_cross_layers) == 0 or point.view_image, "model.point.view_cross_layers",
          "0 unless model.point.view_image is on (it attends to the rendered view)")

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from ep2p_jax import config as config_lib
 from ep2p_jax import compiled, geometry
 from ep2p_jax.atomic_io import atomic_open
-from ep2p_jax.data import batching, benchmark
+from ep2p_jax.data import batching, benchmark, scan_views
 from ep2p_jax.models import ep2p
 from ep2p_jax.models.ep2p import EP2PLoc
 
@@ -177,7 +177,9 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
     image_hw = tuple(model.config.image_hw)
     reads_colours = reads_point_colours(model.config)
 
-    def encode(params, points, valid, pose, K, colours):
+    scan = ep2p.renders_scan(model.config)
+
+    def encode(params, points, valid, pose, K, colours, scan_points, scan_valid, scan_colours):
         if use_ipr:
             centred, kept, mean, num_kept, index = batching.visible_submap(
                 points, valid, pose, K, image_hw=image_hw, budget=budget, kernel_size=IPR_KERNEL_SIZE)
@@ -187,7 +189,10 @@ def _make_encoder(model: EP2PLoc, budget: int, use_ipr: bool):
             num_kept = jnp.sum(valid).astype(jnp.int32)
         colours = jnp.where(kept[:, None], colours[index], 0.0)
         view_pose = geometry.pose_in_frame(pose, mean)  # the submap's own camera, centred frame
-        encoding = model.apply(params, centred, kept, colours, view_pose, K, method=EP2PLoc.encode_points)
+        # the view drawn from the area's scan (model.point.view_image_source = "scan"), in the centred frame
+        scan_args = (jnp.where(scan_valid[:, None], scan_points - mean, 0.0), scan_valid, scan_colours) if scan else ()
+        encoding = model.apply(params, centred, kept, colours, view_pose, K, None, *scan_args,
+                               method=EP2PLoc.encode_points)
         view_grid = jnp.zeros((0, 1)) if encoding.view_grid is None else encoding.view_grid
         view_uv = jnp.zeros((0, 2)) if encoding.view_uv is None else encoding.view_uv
         kept_colours = colours.astype(jnp.float16) if reads_colours else jnp.zeros((0, 3), jnp.float16)
@@ -224,6 +229,7 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
     ident = identity(config, params, area, split)
     encode = encoder(config.model, ident["point_budget"], ident["ipr"])
     image_hw = tuple(config.model.image_hw)
+    scans = scan_views.load_scans(root, [area]) if ep2p.renders_scan(config.model) else None
     fields = {name: [] for name in ("points", "valid", "point_desc", "global_desc", "centroid", "K", "num_raw",
                                     "num_kept", "view_grid", "view_uv", "colours")}
     for index, entry in enumerate(tqdm(entries, desc=f"database {area}", disable=not progress, leave=False)):
@@ -233,7 +239,9 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         colours = batching.fit_colours(_colours_for(config, entry.pointcloud_path, len(raw)), len(raw),
                                        config.model.num_points, index)
         pose = geometry.pose_in_frame_f64(entry.pose_cw, centre)  # the same camera in the host-centred frame
-        out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32), colours))
+        view_points = _scan_view(config, scans, area, entry, raw, index, centre)
+        out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32), colours,
+                                    *view_points))
         centred, kept, point_desc, global_desc, mean, num_kept, view_grid, view_uv, kept_colours = out
         fields["points"].append(np.where(kept[:, None], centred, 0.0).astype(np.float32))
         fields["valid"].append(kept)
@@ -254,6 +262,22 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
                     pointcloud_paths=tuple(e.pointcloud_path for e in entries),
                     **{**arrays, "num_raw": arrays["num_raw"].astype(np.int32),
                        "num_kept": arrays["num_kept"].astype(np.int32)})
+
+
+def _scan_view(config: ml_collections.ConfigDict, scans: dict | None, area: str, entry, raw: np.ndarray, index: int,
+               centre: np.ndarray) -> scan_views.ScanView:
+    """What a submap's view is rendered from with model.point.view_image_source = "scan" (as the training
+    items', `batching._scan_view_of`, from the database camera alone); zero-size fields otherwise."""
+    if scans is None:
+        return scan_views.empty()
+    count = int(config.model.point.view_scan_points)
+    scan = scans.get(area)
+    if scan is None:  # no scan in this area: the submap's own points
+        return scan_views.submap_view(raw, benchmark.load_submap_colours(entry.pointcloud_path, len(raw)), count,
+                                      index, centre)
+    hw = batching.image_size(entry.image_path)
+    return scan_views.scan_view(scan, scan_views.frustum_rows(scan.points, entry.pose_cw, entry.K, hw), count, index,
+                                centre)
 
 
 # ---------------------------------------------------------------------------- files

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from ep2p_jax import geometry, pnp
 from ep2p_jax.geometry import pose_errors
-from ep2p_jax.models import heads
+from ep2p_jax.models import ep2p, heads
 from ep2p_jax.models.ep2p import EP2PLoc
 
 _MIN_KL_POINTS = 6  # self-initialisation draws 6-point subsets (pnp.solve_pnp)
@@ -398,10 +398,13 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     # Items go through lax.map, not vmap: the per-item program is then the same whatever the
     # local batch size, so N devices reproduce the 1-device numbers bit for bit instead of
     # drifting through Adam and the PnP (vmapped batches of 1 and 2 round differently).
+    scan = ep2p.renders_scan(config.model)
+
     def encode(item):
-        image, points, valid, colours, view_pose, view_K, prior_factor = item
+        image, points, valid, colours, view_pose, view_K, prior_factor, scan_points, scan_valid, scan_colours = item
+        scan_args = (scan_points, scan_valid, scan_colours) if scan else ()
         return (model.apply(params, image, method=EP2PLoc.encode_image),
-                model.apply(params, points, valid, colours, view_pose, view_K, prior_factor,
+                model.apply(params, points, valid, colours, view_pose, view_K, prior_factor, *scan_args,
                             method=EP2PLoc.encode_points))
 
     view_pose = positives.view_pose
@@ -415,7 +418,8 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     prior_factor = view_prior_factors(item_rngs, float(config.loss.view_prior_dropout)) \
         if config.loss.view_prior_dropout > 0 else None
     image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours,
-                                                view_pose, positives.view_K, prior_factor))
+                                                view_pose, positives.view_K, prior_factor, positives.scan_points,
+                                                positives.scan_valid, positives.scan_colours))
 
     all_global, all_area = point_enc.global_desc, area
     if axis_name is not None:

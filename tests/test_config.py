@@ -89,7 +89,11 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("eval.flow_refine_final_threshold_px=-1.0", "eval.flow_refine_final_threshold_px"),
     ("eval.flow_refine_map=dense", "eval.flow_refine_map"),
     ("eval.flow_refine_map=area_final", "eval.flow_refine_map"),  # needs eval.flow_refine_final_rounds > 0
-    ("eval.view_prior_scale=0.5", "eval.view_prior_scale")])  # the tiny model has no view prior
+    ("eval.view_prior_scale=0.5", "eval.view_prior_scale"),  # the tiny model has no view prior
+    ("model.point.view_image_source=mesh", "model.point.view_image_source"),
+    ("model.point.view_image_source=scan", "model.point.view_image_source"),  # the tiny model renders no view
+    ("model.point.view_scan_points=0", "model.point.view_scan_points"),
+    ("model.point.view_render_cell=0", "model.point.view_render_cell")])
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])
     with pytest.raises(ValueError, match=f"config.{key} = "):
@@ -123,6 +127,10 @@ def test_synthetic_view_is_the_synthetic_protocol_with_the_localizing_levers():
     assert view["data"]["synthetic_preset"] == "textured" and view["eval"]["pnp"] == "likelihood"
     for ablation in ("eval.pnp=epnp_ransac", "eval.pnp=learned", "eval.flow_refine_rounds=0"):  # one override each
         config_lib.validate(config_lib.apply_overrides(load("synthetic_view"), [ablation]))
+    scan = ["model.point.view_image_source=scan", "model.point.view_render_cell=2"]  # the scan-rendered view
+    config_lib.validate(config_lib.apply_overrides(load("synthetic_view"), scan))
+    with pytest.raises(ValueError, match="config.eval.refine_rounds = "):  # the rounds re-encode kept points only
+        config_lib.validate(config_lib.apply_overrides(load("synthetic_view"), scan + ["eval.refine_rounds=1"]))
     from ep2p_jax.models.ep2p import EP2PLoc
 
     model = EP2PLoc(load("synthetic_view").model)

@@ -59,6 +59,61 @@ def test_render_view_matches_a_loop_reference():
     np.testing.assert_allclose(got, expected, atol=1e-5)
 
 
+def _render_depth_tested_reference(points, valid, colours, pose, K, image_hw, cell, fill_rounds, window):
+    """The loop reference with the scan's depth test: a cell's nearest depths opened with OpenCV (erode then
+    dilate, outside the image neutral), a point drawn only within 3 % + 2 cm of the opened depth there."""
+    import cv2
+
+    h, w = image_hw
+    rows, cols = -(-h // cell), -(-w // cell)
+    camera = points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    cells = []
+    for p, ok in zip(camera, valid):
+        if not ok or p[2] <= 0.05:
+            cells.append(None)
+            continue
+        u, v = K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
+        i, j = int(np.floor((v + 0.5) / cell)), int(np.floor((u + 0.5) / cell))
+        cells.append((i, j) if 0 <= i < rows and 0 <= j < cols else None)
+    nearest = np.full((rows, cols), 1e9, np.float32)
+    for p, at in zip(camera, cells):
+        if at is not None:
+            nearest[at] = min(nearest[at], p[2])
+    kernel = np.ones((window, window), np.uint8)
+    opened = cv2.dilate(cv2.erode(nearest, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=1e9), kernel,
+                        borderType=cv2.BORDER_CONSTANT, borderValue=-1e9)
+    keep = [at is not None and (opened[at] >= 1e9 or p[2] <= opened[at] * 1.03 + 0.02) for p, at in zip(camera, cells)]
+    return _render_reference(points, valid & np.array(keep), colours, pose, K, image_hw, cell, fill_rounds)
+
+
+def test_render_view_depth_test_hides_far_points_seen_through_a_sparse_near_surface():
+    """A dense far wall (z = 6 m, red) behind a sparse near wall (z = 3 m, blue, points 2 px apart): without
+    the test the far wall shows between the near points; with it every drawn colour is the near wall's, and the image
+    matches the loop reference with the same rule (OpenCV's erode / dilate)."""
+    grid = np.arange(-1.5, 1.5, 0.01)
+    far = np.stack(np.meshgrid(grid * 4, grid * 4), -1).reshape(-1, 2)[::2]
+    near = np.stack(np.meshgrid(grid[::15], grid[::15]), -1).reshape(-1, 2) + 0.011  # off the pixel edges
+    points = np.concatenate([np.c_[far, np.full(len(far), 2.0)], np.c_[near, np.full(len(near), -1.0)]]).astype(np.float32)
+    colours = np.concatenate([np.tile([1.0, -1.0, -1.0], (len(far), 1)), np.tile([-1.0, -1.0, 1.0], (len(near), 1))])
+    colours, valid = colours.astype(np.float32), np.ones(len(points), bool)
+    render = jax.jit(lambda *a, window: view.render_view(*a, image_hw=(64, 64), cell=1, fill_rounds=2,
+                                                          depth_window=window), static_argnames="window")
+    plain = np.asarray(render(points, valid, colours, POSE, K, window=0))
+    tested = np.asarray(render(points, valid, colours, POSE, K, window=5))
+    centre = (slice(24, 40), slice(24, 40))  # inside the near wall's image (it spans ~+-13 px around 31.5)
+    assert (plain[centre][..., 0] > 0.5).mean() > 0.5  # the far wall's red shows through
+    assert (tested[centre][..., 2] > 0.99).all() and (tested[centre][..., 0] < -0.99).all()  # only the near wall
+    assert (tested[:8, :8, 0] > 0.99).all()  # the far wall where nothing is in front of it
+    expected = _render_depth_tested_reference(points, valid, colours, POSE, K, (64, 64), 1, 2, 5)
+    np.testing.assert_allclose(tested, expected, atol=1e-5)
+    # the same rule at 2 px cells, on the random cloud
+    points, colours, valid = _cloud(3, 3000)
+    got = np.asarray(jax.jit(lambda *a: view.render_view(*a, image_hw=(64, 64), cell=2, fill_rounds=3,
+                                                         depth_window=3))(points, valid, colours, POSE, K))
+    np.testing.assert_allclose(got, _render_depth_tested_reference(points, valid, colours, POSE, K, (64, 64), 2, 3, 3),
+                               atol=1e-5)
+
+
 def test_sample_grid_is_bilinear_between_patch_centres():
     rng = np.random.default_rng(1)
     grid = rng.normal(size=(4, 5, 3)).astype(np.float32)

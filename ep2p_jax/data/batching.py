@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ep2p_jax import geometry, ipr
-from ep2p_jax.data import benchmark
+from ep2p_jax.data import benchmark, scan_views
 from ep2p_jax.models import ep2p, heads
 
 COVERAGE_SAMPLE_POINTS = 256  # submap points used to measure view coverage (share, not count)
@@ -40,6 +40,11 @@ class TrainingSet:
     # curriculum (config data.own_positive_steps): before this step every positive is the query's own
     # submap (drawn the same way, then replaced, so later batches equal the plain run's)
     own_positive_steps: int = 0
+    # model.point.view_image_source = "scan" (`with_scans`): points per rendered view (0 = none), the
+    # training areas' scans by area name, and per entry the rows of its area's scan in its camera's frustum
+    scan_count: int = 0
+    scans: "dict | None" = None
+    scan_rows: "tuple | None" = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +82,11 @@ class Batch(NamedTuple):
     # the positive's point colours in [-1, 1] like the images (`fit_colours`; 0 in padding and
     # where the benchmark has none: `TrainingSet.has_colours`)
     colours: np.ndarray  # f32[B, M, 3]
+    # what the view is rendered from (`scan_views`; N = TrainingSet.scan_count, 0 without scans): the area's
+    # scan in the positive's database camera's frustum and the query's, in the same frame
+    scan_points: np.ndarray  # f32[B, N, 3]
+    scan_valid: np.ndarray  # bool[B, N]
+    scan_colours: np.ndarray  # f32[B, N, 3] in [-1, 1]
 
 
 def coverage_sample(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -131,7 +141,7 @@ def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num
                                     for entry in area_entries)
         poses = [entry.pose_cw for entry in area_entries]
         Ks = [entry.K for entry in area_entries]
-        sizes = [_image_hw(entry.image_path) for entry in area_entries]
+        sizes = [image_size(entry.image_path) for entry in area_entries]
         poses_centred = np.stack([geometry.pose_in_frame_f64(pose, centre) for pose in poses])
         if len(set(sizes)) != 1:
             raise benchmark.BenchmarkFormatError(f"area {area}: images of different sizes {sorted(set(sizes))}")
@@ -146,7 +156,8 @@ def build_training_set(root, split_dir: str, areas: Sequence[str], image_hw, num
                        tuple(int(n) for n in image_hw), int(num_points), bool(coloured))
 
 
-def _image_hw(path: str) -> tuple[int, int]:
+def image_size(path: str) -> tuple[int, int]:
+    """(height, width) of an image file on disk (its header)."""
     import cv2  # local: only the header is needed
 
     image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
@@ -201,7 +212,8 @@ def augment_batch(batch: Batch, augment: Augmentation, rng: np.random.Generator)
     for item in range(batch.image.shape[0]):
         yaw = np.radians(rng.uniform(-augment.yaw_deg, augment.yaw_deg))
         motion = _rigid(yaw, rng.normal(0.0, augment.shift_m, 3) if augment.shift_m > 0 else np.zeros(3))
-        for name, valid in (("points", batch.points_valid), ("query_points", batch.query_points_valid)):
+        for name, valid in (("points", batch.points_valid), ("query_points", batch.query_points_valid),
+                            ("scan_points", batch.scan_valid)):
             moved = out[name][item].astype(np.float64) @ motion[:3, :3].T + motion[:3, 3]
             out[name][item] = np.where(valid[item][:, None], moved, 0.0)
         for name in ("pose_gt", "submap_pose"):
@@ -233,7 +245,38 @@ def _load_item(data: TrainingSet, query: int, positive: int):
 
     return (image, K.astype(np.float32), centred(query_entry.pose_cw).astype(np.float32),
             padded.astype(np.float32), valid, centred(positive_entry.pose_cw).astype(np.float32),
-            submap_K.astype(np.float32), np.int32(data.area_of[query]), own, own_valid, colours)
+            submap_K.astype(np.float32), np.int32(data.area_of[query]), own, own_valid, colours,
+            *_scan_view_of(data, query, positive, points, centre))
+
+
+def _scan_view_of(data: TrainingSet, query: int, positive: int, points: np.ndarray,
+                  centre: np.ndarray) -> scan_views.ScanView:
+    """The points the item's view is rendered from (`with_scans`), relative to the positive's centre."""
+    if data.scan_count == 0:
+        return scan_views.empty()
+    area = data.area_names[data.area_of[positive]]
+    seed = int(query) * len(data.entries) + int(positive)
+    scan = (data.scans or {}).get(area)
+    if scan is None:  # no scan in this area: the submap's own points
+        colours = benchmark.load_submap_colours(data.entries[positive].pointcloud_path, len(points)) \
+            if data.has_colours else None
+        return scan_views.submap_view(points, colours, data.scan_count, seed, centre)
+    rows = np.union1d(data.scan_rows[positive], data.scan_rows[query])
+    return scan_views.scan_view(scan, rows, data.scan_count, seed, centre)
+
+
+def with_scans(data: TrainingSet, root, count: int) -> TrainingSet:
+    """`data` whose items carry `count` points of their area's scan per view (model.point.view_image_source =
+    "scan"; `scan_views`); the frustum of every entry's camera is found once here."""
+    if count < 1:
+        raise ValueError(f"with_scans needs count >= 1 scan points per view, got {count}")
+    scans = scan_views.load_scans(root, data.area_names)
+    rows = []
+    for index, entry in enumerate(data.entries):
+        scan = scans.get(data.area_names[data.area_of[index]])
+        rows.append(np.zeros(0, np.int32) if scan is None else
+                    scan_views.frustum_rows(scan.points, entry.pose_cw, entry.K, image_size(entry.image_path)))
+    return dataclasses.replace(data, scan_count=int(count), scans=scans, scan_rows=tuple(rows))
 
 
 def fit_submap(points: np.ndarray, num_points: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -330,11 +373,15 @@ class Positives(NamedTuple):
     colours: jax.Array  # f32[budget, 3] of the kept points (0 where the batch has none)
     view_pose: jax.Array  # f32[4, 4] T_cw of the submap's own image in the centred frame
     view_K: jax.Array  # f32[3, 3] its intrinsics
+    # what the view is rendered from (Batch.scan_*), in the centred frame: f32[N, 3], bool[N], f32[N, 3]
+    scan_points: jax.Array
+    scan_valid: jax.Array
+    scan_colours: jax.Array
 
 
 def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, occluders=None, occluders_valid=None,
-                     colours=None, *, image_hw, budget: int, stride: int, kernel_size: int = 9,
-                     depth_tolerance: float = 0.0) -> Positives:
+                     colours=None, scan_points=None, scan_valid=None, scan_colours=None, *, image_hw, budget: int,
+                     stride: int, kernel_size: int = 9, depth_tolerance: float = 0.0) -> Positives:
     """One item: IPR with the submap's own pose (as the database is built), compaction, labels.
 
     Labels: a kept point is in patch c when it projects inside the query image and is visible
@@ -351,7 +398,12 @@ def prepare_positive(points, points_valid, submap_pose, submap_K, pose_gt, K, oc
     label, uv = patch_labels(centred, valid, pose, K, image_hw=image_hw, stride=stride, kernel_size=kernel_size,
                              occluders=occluders, occluders_valid=occluders_valid, depth_tolerance=depth_tolerance)
     view_pose = geometry.pose_in_frame(submap_pose, mean)
-    return Positives(centred, valid, pose, label, uv, num_kept, kept_colours, view_pose, submap_K)
+    if scan_points is None:
+        scan_points, scan_valid, scan_colours = (jnp.asarray(a) for a in scan_views.empty())
+    else:
+        scan_points = jnp.where(scan_valid[:, None], scan_points - mean, 0.0)
+    return Positives(centred, valid, pose, label, uv, num_kept, kept_colours, view_pose, submap_K,
+                     scan_points, scan_valid, scan_colours)
 
 
 def patch_labels(points, valid, pose, K, *, image_hw, stride: int, kernel_size: int = 9, occluders=None,
@@ -406,4 +458,5 @@ def prepare_positives(batch, *, image_hw, budget: int, stride: int, depth_tolera
     fn = lambda a: prepare_positive(*a, image_hw=image_hw, budget=budget, stride=stride,  # noqa: E731
                                     depth_tolerance=depth_tolerance)
     return jax.lax.map(fn, (batch.points, batch.points_valid, batch.submap_pose, batch.submap_K,
-                            batch.pose_gt, batch.K, batch.query_points, batch.query_points_valid, batch.colours))
+                            batch.pose_gt, batch.K, batch.query_points, batch.query_points_valid, batch.colours,
+                            batch.scan_points, batch.scan_valid, batch.scan_colours))

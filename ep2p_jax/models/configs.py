@@ -46,6 +46,14 @@ def full() -> ml_collections.ConfigDict:
     # encoder, and read at each point's projection, added to its descriptor (a siamese cue: the no-learning
     # match of such renderings with the query beats the trained networks, docs/probes.md); needs colours
     c.point.view_image = False
+    # ours, with view_image: what is rendered into the view. "submap": the submap's kept points (a few thousand
+    # voxel-averaged points, 1 / view_render_cell resolution); "scan": the area's dense coloured scan
+    # (<area>/map.npy + map_rgb.npy) seen from that camera, view_scan_points of its points in the database camera's
+    # frustum (in training also the query's), with a depth test (models.view.render_view); an area without a
+    # scan draws its submap's own points
+    c.point.view_image_source = "submap"
+    c.point.view_scan_points = 32768
+    c.point.view_render_cell = 4  # pixels per rendered cell (4: 32 x 32 cells at 128 px)
     # ours: the distance between each point's projection in that view and each query patch as a prior
     # in the patch logits (models.view.view_prior_features: a cosine kernel through the descriptors'
     # last VIEW_PRIOR_DIMS dimensions, width learned); needs nothing but the view's camera

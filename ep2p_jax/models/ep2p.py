@@ -117,7 +117,14 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
 
 VIEW_FEATURES = view.VIEW_FEATURES  # re-exported: the encoder input width
 VIEW_FREQS = view.VIEW_FREQS
+SCAN_DEPTH_WINDOW = 3  # cells of the opening in render_view's depth test for the scan (~6 px at 2 px cells)
 view_features = view.view_features
+
+
+def renders_scan(model_config: ml_collections.ConfigDict) -> bool:
+    """Whether the model's view is rendered from the area's scan (model.point.view_image with
+    view_image_source = "scan"): its inputs then carry scan points (data.scan_views)."""
+    return bool(model_config.point.view_image) and model_config.point.view_image_source == "scan"
 
 
 class EP2PLoc(nn.Module):
@@ -173,13 +180,22 @@ class EP2PLoc(nn.Module):
 
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
                       view_pose: jax.Array | None = None, view_K: jax.Array | None = None,
-                      prior_factor: jax.Array | None = None) -> PointEncoding:
+                      prior_factor: jax.Array | None = None, scan_points: jax.Array | None = None,
+                      scan_valid: jax.Array | None = None, scan_colours: jax.Array | None = None) -> PointEncoding:
+        """scan_points f32[N, 3] / scan_valid bool[N] / scan_colours f32[N, 3] in [-1, 1]: what the view is
+        rendered from with model.point.view_image_source = "scan" (the area's scan around the view, in the
+        frame of `points`; data.scan_views); not read otherwise."""
         point_config, image_hw = self.config.point, tuple(self.config.image_hw)
         view_grid = view_uv = None
         wants_view = any(point_config[key] for key in ("view_features", "view_image", "view_prior"))
         if wants_view and (view_pose is None or view_K is None):
             raise ValueError("model.point.view_features / view_image / view_prior need the submap's own camera (view_pose "
                              "f32[4, 4] T_cw and view_K f32[3, 3], in the frame of the points)")
+        if renders_scan(self.config) and (scan_points is None or scan_valid is None or scan_colours is None
+                                          or scan_points.shape[0] == 0):
+            raise ValueError("model.point.view_image_source='scan' renders the area's scan: pass scan_points f32[N, 3] "
+                             "(N >= 1), scan_valid bool[N] and scan_colours f32[N, 3] (data.scan_views; training: "
+                             "batching.with_scans)")
         features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.view_features else None
         point_desc, aux = self.point_encoder(points, valid, colours if point_config.colour_features else None,
                                              features)
@@ -188,7 +204,12 @@ class EP2PLoc(nn.Module):
                 raise ValueError("model.point.view_image renders the submap's colours: pass colours f32[M, 3]")
             # the submap rendered into its own view, through the image encoder (shared weights), read
             # at each point's projection there: a siamese cue, similar content gives similar features
-            rendered = view.render_view(points, aux["point_valid"], colours, view_pose, view_K, image_hw)
+            if point_config.view_image_source == "scan":
+                rendered = view.render_view(scan_points, scan_valid, scan_colours, view_pose, view_K, image_hw,
+                                            cell=int(point_config.view_render_cell), depth_window=SCAN_DEPTH_WINDOW)
+            else:
+                rendered = view.render_view(points, aux["point_valid"], colours, view_pose, view_K, image_hw,
+                                            cell=int(point_config.view_render_cell))
             grid = self.image_encoder(rendered).reshape(*self.patch_grid(image_hw), -1)
             uv, _ = geometry.project(points, view_pose, view_K)
             sampled = view.sample_grid(grid, uv, self.stride)
@@ -244,7 +265,8 @@ class EP2PLoc(nn.Module):
         """Touches every submodule (used by init): returns (ImageEncoding, PointEncoding, logits,
         pixel features at the patch centres f[P, D], weights f[M, 2] for the first patch)."""
         image_enc = self.encode_image(image)
-        point_enc = self.encode_points(points, valid, jnp.zeros_like(points), jnp.eye(4), jnp.eye(3))
+        scan = (points, valid, jnp.zeros_like(points)) if renders_scan(self.config) else ()
+        point_enc = self.encode_points(points, valid, jnp.zeros_like(points), jnp.eye(4), jnp.eye(3), None, *scan)
         logits = self.classify_patches(point_enc.point_desc, image_enc.patch_desc, image_enc.global_desc,
                                        point_enc.view_grid, point_enc.view_uv)
         pixel_desc = self.pixel_features(image_enc.patch_desc, jnp.zeros(image_enc.patch_desc.shape[:1] + (2,)))

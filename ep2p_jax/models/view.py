@@ -51,13 +51,17 @@ def patch_centres(grid_hw: tuple[int, int], stride: int) -> jax.Array:
 
 
 def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw: jax.Array, K: jax.Array,
-                image_hw: tuple[int, int], cell: int = 4, fill_rounds: int = 4) -> jax.Array:
+                image_hw: tuple[int, int], cell: int = 4, fill_rounds: int = 4, depth_window: int = 0) -> jax.Array:
     """The submap's colours seen from its own camera: f32[H, W, 3] in [-1, 1] like the images.
 
     Rendered at 1 / cell resolution: each cell takes the colour of its nearest point (depth > 5 cm);
     then `fill_rounds` times every empty cell with filled 3 x 3 neighbours takes their mean; cells
     still empty are 0 (mid grey); upsampled to the image size by repetition. points f32[M, 3],
     valid bool[M], colours f32[M, 3] in [-1, 1], pose_cw / K as `view_features`.
+    depth_window = w > 0 (a dense scan, model.point.view_image_source = "scan"): a point is drawn only
+    where its depth is within DEPTH_SLACK of the cells' depth map opened over w x w cells (the minimum,
+    then the maximum; as flow_refine.render_points), so far points do not show through the gaps of a
+    sampled near surface; 0 keeps every cell's nearest point (the submap's sparse kept points).
     """
     h, w = image_hw
     rows, cols = -(-h // cell), -(-w // cell)
@@ -66,6 +70,9 @@ def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw
     ok = valid & (depth > 0.05) & (index[:, 0] >= 0) & (index[:, 0] < cols) & (index[:, 1] >= 0) & (index[:, 1] < rows)
     flat = jnp.where(ok, index[:, 1] * cols + index[:, 0], rows * cols)  # rows * cols = a dump slot
     nearest = jnp.full((rows * cols + 1,), jnp.inf).at[flat].min(jnp.where(ok, depth, jnp.inf))
+    if depth_window > 0:
+        opened = _open_depth(nearest[:-1].reshape(rows, cols), depth_window).reshape(-1)
+        ok = ok & (depth <= jnp.append(opened, jnp.inf)[flat] * (1.0 + DEPTH_SLACK) + DEPTH_MARGIN_M)
     winner = ok & (depth <= nearest[flat])
     slot = jnp.where(winner, flat, rows * cols)
     image = jnp.zeros((rows * cols + 1, 3)).at[slot].set(colours)[:-1].reshape(rows, cols, 3)
@@ -79,6 +86,21 @@ def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw
         filled = filled | new
     image = jnp.where(filled[..., None], image, 0.0)
     return jnp.repeat(jnp.repeat(image, cell, axis=0), cell, axis=1)[:h, :w]
+
+
+DEPTH_SLACK = 0.03  # render_view's depth test (depth_window > 0): depth <= opened x (1 + slack) + margin
+DEPTH_MARGIN_M = 0.02
+
+
+def _open_depth(depth: jax.Array, window: int) -> jax.Array:
+    """The minimum then the maximum of f[R, C] over window x window neighbourhoods (inf = empty stays
+    empty under the minimum; outside the map counts as empty for both)."""
+    big = jnp.float32(1e9)
+    filled = jnp.minimum(depth, big)
+    pad = ((window // 2, (window - 1) // 2), (window // 2, (window - 1) // 2))
+    eroded = jax.lax.reduce_window(filled, big, jax.lax.min, (window, window), (1, 1), pad)
+    dilated = jax.lax.reduce_window(eroded, -big, jax.lax.max, (window, window), (1, 1), pad)
+    return jnp.where(dilated >= big, jnp.inf, dilated)
 
 
 def _box3(x: jax.Array) -> jax.Array:

@@ -35,6 +35,7 @@ from ep2p_jax.train_state import TrainState, create_state, learning_rate_schedul
 from ep2p_jax import config as config_lib
 from ep2p_jax import losses
 from ep2p_jax.data import batching
+from ep2p_jax.models import ep2p
 from ep2p_jax.models.ep2p import EP2PLoc
 
 AXIS = "data"
@@ -275,6 +276,8 @@ def _train_locked(config: ml_collections.ConfigDict, workdir: str, progress: boo
     data = dataclasses.replace(data, augment=batching.Augmentation(
         config.data.augment_yaw_deg, config.data.augment_shift_m, config.data.augment_colour),
         own_positive_steps=int(config.data.own_positive_steps))
+    if ep2p.renders_scan(config.model):
+        data = batching.with_scans(data, config.data.root, int(config.model.point.view_scan_points))
     if (config.model.point.colour_features or config.model.point.view_image) and not data.has_colours:
         raise FileNotFoundError(
             f"model.point.colour_features / view_image is on but the benchmark in {config.data.root} has no point colours "
