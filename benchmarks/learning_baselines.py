@@ -25,6 +25,9 @@ class Pair(NamedTuple):
     view_grid: np.ndarray  # the database's rendered-view tokens and projections (model.point.view_cross_layers)
     view_uv: np.ndarray
     coverage: float  # share of the query's view this submap covers (evaluate.view_coverage)
+    # model.point.view_image_source = "scan": the area's scan in the database camera's and the query's frustum,
+    # same frame (data.scan_views.ScanView, as a training item's); None for other models
+    scan: object = None
 
 
 def _baseline_pairs(config, workdir: str, step: int | None = None):
@@ -34,7 +37,8 @@ def _baseline_pairs(config, workdir: str, step: int | None = None):
     from ep2p_jax import database as database_lib
     from ep2p_jax import evaluate
     from ep2p_jax import localize as localize_lib
-    from ep2p_jax.data import areas, batching, benchmark
+    from ep2p_jax.data import areas, batching, benchmark, scan_views
+    from ep2p_jax.models import ep2p
     from ep2p_jax.models.ep2p import EP2PLoc
 
     _, test_areas = areas.resolve_areas(config)
@@ -51,6 +55,7 @@ def _baseline_pairs(config, workdir: str, step: int | None = None):
     kept_index = jax.jit(lambda points, valid, pose, K: batching.visible_submap(
         points, valid, pose, K, image_hw=image_hw, budget=config.model.point_budget,
         kernel_size=database_lib.IPR_KERNEL_SIZE)[4])
+    scans = scan_views.load_scans(root, test_areas) if ep2p.renders_scan(config.model) else None
     for index, entry in enumerate(queries):
         best = int(np.argmax(coverage[index]))
         if coverage[index, best] < config.data.positive_min_coverage:
@@ -73,7 +78,26 @@ def _baseline_pairs(config, workdir: str, step: int | None = None):
                    evaluate._local_pose(db.pose_cw[best], db.centroid[best]), db.K[best], np.asarray(db.valid[best]),
                    evaluate._local_pose(entry.pose_cw, db.centroid[best]), K,
                    np.asarray(db.point_desc[best], np.float32), db.view_grid[best], db.view_uv[best],
-                   float(coverage[index, best]))
+                   float(coverage[index, best]), _pair_scan(config, scans, test_areas[0], db, best, raw, entry, K))
+
+
+def _pair_scan(config, scans, area: str, db, best: int, raw: np.ndarray, query, query_K):
+    """What a scan model's view of the pair is drawn from (None for other models): the area's scan in the
+    frusta of the submap's camera and the query's (a training item's crop; data.scan_views), in the pair's frame
+    (origin db.centroid[best]); an area without a scan draws the submap's own points."""
+    from ep2p_jax.data import benchmark, scan_views
+
+    if scans is None:
+        return None
+    count = int(config.model.point.view_scan_points)
+    scan = scans.get(area)
+    if scan is None:
+        return scan_views.submap_view(raw, benchmark.load_submap_colours(db.pointcloud_paths[best], len(raw)), count,
+                                      best, db.centroid[best])
+    image_hw = tuple(config.model.image_hw)  # K at the model's size: the same frusta as the native ones
+    rows = np.union1d(scan_views.frustum_rows(scan.points, db.pose_cw[best], db.K[best], image_hw),
+                      scan_views.frustum_rows(scan.points, query.pose_cw, query_K, image_hw))
+    return scan_views.scan_view(scan, rows, count, best, db.centroid[best])
 
 
 def _score(ranked: np.ndarray, label: np.ndarray) -> tuple[int, int]:

@@ -41,6 +41,7 @@ Prints a table, writes JSON (default benchmarks/results/render_refine_<workdir n
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -118,9 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     blends = [float(b) for b in args.blend.split(",") if b.strip()]
 
     @jax.jit
-    def classify(params, pixels, points, valid, colours, view_pose, view_K):
+    def classify_jit(params, pixels, points, valid, colours, view_pose, view_K, scan=()):
         image = model.apply(params, pixels, method=EP2PLoc.encode_image)
-        encoding = model.apply(params, points, valid, colours, view_pose, view_K, method=EP2PLoc.encode_points)
+        encoding = model.apply(params, points, valid, colours, view_pose, view_K, None, *scan,
+                               method=EP2PLoc.encode_points)
         logits = model.apply(params, encoding.point_desc, image.patch_desc, image.global_desc, encoding.view_grid,
                              encoding.view_uv, method=EP2PLoc.classify_patches)
         return jnp.argmax(logits[:, 1:], -1) + 1, jax.nn.log_softmax(logits, -1)
@@ -128,10 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     blend = jax.jit(geometry.blend_poses)
 
     @jax.jit
-    def global_distance(params, pixels, points, valid, colours, view_pose, view_K):
+    def global_distance_jit(params, pixels, points, valid, colours, view_pose, view_K, scan=()):
         image = model.apply(params, pixels, method=EP2PLoc.encode_image)
-        encoding = model.apply(params, points, valid, colours, view_pose, view_K, method=EP2PLoc.encode_points)
+        encoding = model.apply(params, points, valid, colours, view_pose, view_K, None, *scan,
+                               method=EP2PLoc.encode_points)
         return jnp.linalg.norm(encoding.global_desc - image.global_desc)
+
+    classify, global_distance = classify_jit, global_distance_jit
 
     def error(pose, truth):
         if not np.all(np.isfinite(pose)):
@@ -170,6 +175,10 @@ def main(argv: list[str] | None = None) -> int:
         inputs = (params, pair.pixels.astype(np.float32), pair.points.astype(np.float32), pair.valid,
                   colours.astype(np.float32))
         view_K = pair.view_K.astype(np.float32)
+        if pair.scan is not None:  # a scan model: its view drawn from the pair's crop of the area's scan
+            scan = tuple(pair.scan)
+            classify = functools.partial(classify_jit, scan=scan)
+            global_distance = functools.partial(global_distance_jit, scan=scan)
         for fraction in blends:
             camera = np.asarray(blend(pair.view_pose.astype(np.float32), pair.query_pose.astype(np.float32),
                                       np.float32(fraction)))

@@ -168,6 +168,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(data.own_positive_steps) >= 0, "data.own_positive_steps", "a step >= 0 (0 = off)")
     for key in ("visibility_hidden", "cross_attention_heads"):
         need(int(config.model.heads[key]) >= 0, f"model.heads.{key}", "an integer >= 0 (0 = off)")
+    need(not config.model.heads.visibility_evidence or int(config.model.heads.visibility_hidden) > 0,
+         "model.heads.visibility_evidence", "False unless model.heads.visibility_hidden > 0 (it feeds that head)")
     pretrained = config.model.image.pretrained
     need(isinstance(pretrained, str) and (not pretrained or pretrained.endswith(".npz")), "model.image.pretrained",
          "'' or a .npz written by python -m ep2p_jax.models.pretrained convert (a .pth is converted first)")

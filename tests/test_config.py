@@ -93,7 +93,8 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("model.point.view_image_source=mesh", "model.point.view_image_source"),
     ("model.point.view_image_source=scan", "model.point.view_image_source"),  # the tiny model renders no view
     ("model.point.view_scan_points=0", "model.point.view_scan_points"),
-    ("model.point.view_render_cell=0", "model.point.view_render_cell")])
+    ("model.point.view_render_cell=0", "model.point.view_render_cell"),
+    ("model.heads.visibility_evidence=True", "model.heads.visibility_evidence")])  # the tiny model has no such head
 def test_validate_names_the_bad_key(override, key):
     config = config_lib.apply_overrides(load("tiny"), [override])
     with pytest.raises(ValueError, match=f"config.{key} = "):

@@ -164,6 +164,40 @@ def test_visibility_head_gives_the_factorised_distribution():
         module.apply(params, points, patches)
 
 
+def test_visibility_evidence_feeds_the_patch_logits_match_quality_to_the_visibility_head():
+    """visibility_evidence: v also reads [log-sum-exp - log P, max - log P, entropy / log P] of the point's patch
+    logits (NumPy reference); p(in image) then changes with the patches, though no gradient reaches them through
+    it (the patch logits learn from the patch loss alone)."""
+    rng = np.random.default_rng(8)
+    points = rng.normal(size=(9, 6)).astype(np.float32)
+    patches = rng.normal(size=(5, 6)).astype(np.float32)
+    context = rng.normal(size=(4,)).astype(np.float32)
+    module = heads.PatchClassifier((8,), cosine_scale=10.0, visibility_hidden=16, visibility_evidence=True)
+    params = module.init(jax.random.key(3), points, patches, context=context)
+    out = np.asarray(module.apply(params, points, patches, context=context), np.float64)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    pairs = np.concatenate(np.broadcast_arrays(points[:, None], patches[None]), -1)
+    mlp = np.maximum(pairs @ p["first_kernel"] + p["first_bias"], 0) @ p["out_kernel"][:, 0] + p["out_bias"][0]
+    logits = mlp + np.exp(p["cosine_log_scale"]) * points @ patches.T
+    lse = np.log(np.exp(logits).sum(1))
+    soft = np.exp(logits - lse[:, None])
+    evidence = np.stack([lse - np.log(5), logits.max(1) - np.log(5), -(soft * np.log(soft)).sum(1) / np.log(5)], 1)
+    np.testing.assert_allclose(np.asarray(heads.matching_evidence(jnp.asarray(logits, jnp.float32))), evidence,
+                               rtol=1e-5, atol=1e-5)
+    hidden = np.maximum(np.concatenate([points, np.broadcast_to(context, (9, 4)), evidence], 1)
+                        @ p["visibility_hidden"]["kernel"] + p["visibility_hidden"]["bias"], 0)
+    v = (hidden @ p["visibility_out"]["kernel"] + p["visibility_out"]["bias"])[:, 0]
+    np.testing.assert_allclose(out[:, 0], np.log(1 - 1 / (1 + np.exp(-v))), atol=1e-4)
+    moved = np.asarray(module.apply(params, points, patches[::-1] * 2.0, context=context))
+    assert np.abs(moved[:, 0] - out[:, 0]).max() > 1e-4
+    grad = jax.grad(lambda q: module.apply(params, points, q, context=context)[:, 0].sum())(jnp.asarray(patches))
+    np.testing.assert_array_equal(np.asarray(grad), 0.0)
+    plain = heads.PatchClassifier((8,), cosine_scale=10.0, visibility_hidden=16)
+    plain_params = plain.init(jax.random.key(3), points, patches, context=context)
+    unmoved = [np.asarray(plain.apply(plain_params, points, q, context=context))[:, 0] for q in (patches, patches[::-1] * 2)]
+    np.testing.assert_allclose(unmoved[0], unmoved[1], atol=1e-6)  # without it, p(in image) ignores the patches
+
+
 def test_cross_attention_lets_points_see_the_image():
     """cross_attention_heads > 0: the logits of a point depend on all patches (not only through its
     own dot products): changing one patch changes every point's logit for every other patch; off,

@@ -86,6 +86,9 @@ def full() -> ml_collections.ConfigDict:
     # ours, 0 = the paper's learned "not in image" class: > 0 = width of a separate, image-conditioned
     # visibility logit (heads.PatchClassifier; DeepI2P trains such a head on its own)
     c.heads.visibility_hidden = 0
+    # ours, with visibility_hidden: the visibility logit also reads the point's matching evidence over the patches
+    # (heads.matching_evidence: log-sum-exp, maximum, entropy of its patch logits; gradient stopped)
+    c.heads.visibility_evidence = False
     # ours, 0 = off: heads of a cross-attention layer from points to patch descriptors before the
     # classifier (heads.PatchClassifier; the paper's points never see the image)
     c.heads.cross_attention_heads = 0

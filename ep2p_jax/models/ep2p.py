@@ -150,7 +150,7 @@ class EP2PLoc(nn.Module):
         self.point_vlad = netvlad.NetVLAD(c.vlad.num_clusters, c.global_dim, **vlad_init)
         self.classifier = heads.PatchClassifier(tuple(c.heads.classifier_hidden), c.heads.classifier_cosine_scale,
                                                 c.heads.visibility_hidden,
-                                                c.heads.cross_attention_heads)
+                                                c.heads.cross_attention_heads, bool(c.heads.visibility_evidence))
         self.pixel_mlp = heads.PixelMLP(c.heads.pixel_hidden, c.descriptor_dim, c.heads.num_freqs)
         self.weight_head = heads.WeightHead(c.heads.weight_hidden, c.heads.weight_init_log_scale)
         if c.point.view_image:  # weight of the rendered view's features in the point descriptor

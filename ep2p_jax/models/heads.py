@@ -53,6 +53,16 @@ def positional_encoding(r: jax.Array, num_freqs: int = 6) -> jax.Array:
 
 # ---------------------------------------------------------------- modules
 
+def matching_evidence(logits: jax.Array) -> jax.Array:
+    """How well each point matches some patch, from its patch logits f[M, P]: f[M, 3] = [log-sum-exp - log P,
+    max - log P, entropy of the softmax / log P] (PatchClassifier.visibility_evidence)."""
+    log_p = jnp.log(logits.shape[-1])
+    lse = jax.nn.logsumexp(logits, axis=-1)
+    probs = jax.nn.softmax(logits, axis=-1)
+    entropy = -jnp.sum(probs * jax.nn.log_softmax(logits, axis=-1), axis=-1)
+    return jnp.stack([lse - log_p, jnp.max(logits, axis=-1) - log_p, entropy / log_p], -1)
+
+
 class PatchClassifier(nn.Module):
     """logits[m, c] = MLP(concat(point_m, patch_c)) + s * point_m . patch_c, c = 0 a learned
     "not in image" patch, s = exp(learned log scale) (`cosine_scale` at init; 0 = MLP only).
@@ -81,6 +91,11 @@ class PatchClassifier(nn.Module):
     # patch descriptors before it is compared with them (the point side sees the image, as in
     # DeepI2P / CorrI2P / CoFiI2P); pre-norm, residual, the result re-normalised to unit length
     cross_attention_heads: int = 0
+    # ours, with visibility_hidden: the visibility MLP also reads each point's matching evidence, the
+    # log-sum-exp and the maximum of its patch logits (less log P) and the softmax's entropy over patches
+    # (gradient stopped: the patch logits learn from the patch loss alone), so "in image" can follow how
+    # well a point matches somewhere (SuperGlue's dustbin competes with the matches in the same way)
+    visibility_evidence: bool = False
 
     @nn.compact
     def __call__(self, points: jax.Array, patches: jax.Array, naive: bool = False,
@@ -103,8 +118,11 @@ class PatchClassifier(nn.Module):
             raise ValueError("the visibility head (model.heads.visibility_hidden > 0) needs the image's global "
                              "descriptor as context")
         context = jnp.broadcast_to(context, points.shape[:-1] + context.shape[-1:])
+        inputs = [points, context]
+        if self.visibility_evidence:
+            inputs.append(matching_evidence(jax.lax.stop_gradient(logits)))
         hidden = nn.relu(nn.Dense(self.visibility_hidden, name="visibility_hidden")(
-            jnp.concatenate([points, context], axis=-1)))
+            jnp.concatenate(inputs, axis=-1)))
         visibility = nn.Dense(1, name="visibility_out")(hidden)[..., 0]
         return jnp.concatenate([jax.nn.log_sigmoid(-visibility)[..., None],
                                 jax.nn.log_sigmoid(visibility)[..., None] + jax.nn.log_softmax(logits, axis=-1)], -1)
