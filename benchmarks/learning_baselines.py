@@ -78,26 +78,25 @@ def _baseline_pairs(config, workdir: str, step: int | None = None):
                    evaluate._local_pose(db.pose_cw[best], db.centroid[best]), db.K[best], np.asarray(db.valid[best]),
                    evaluate._local_pose(entry.pose_cw, db.centroid[best]), K,
                    np.asarray(db.point_desc[best], np.float32), db.view_grid[best], db.view_uv[best],
-                   float(coverage[index, best]), _pair_scan(config, scans, test_areas[0], db, best, raw, entry, K))
+                   float(coverage[index, best]),
+                   _pair_scan(config, scans, test_areas[0], db, best, raw, colours, entry, K))
 
 
-def _pair_scan(config, scans, area: str, db, best: int, raw: np.ndarray, query, query_K):
+def _pair_scan(config, scans, area: str, db, best: int, raw: np.ndarray, colours, query, query_K):
     """What a scan model's view of the pair is drawn from (None for other models): the area's scan in the
-    frusta of the submap's camera and the query's (a training item's crop; data.scan_views), in the pair's frame
-    (origin db.centroid[best]); an area without a scan draws the submap's own points."""
-    from ep2p_jax.data import benchmark, scan_views
+    frusta of the submap's camera and the query's (as a training item's), in the pair's frame (origin
+    db.centroid[best])."""
+    from ep2p_jax.data import scan_views
 
     if scans is None:
         return None
-    count = int(config.model.point.view_scan_points)
     scan = scans.get(area)
-    if scan is None:
-        return scan_views.submap_view(raw, benchmark.load_submap_colours(db.pointcloud_paths[best], len(raw)), count,
-                                      best, db.centroid[best])
     image_hw = tuple(config.model.image_hw)  # K at the model's size: the same frusta as the native ones
-    rows = np.union1d(scan_views.frustum_rows(scan.points, db.pose_cw[best], db.K[best], image_hw),
-                      scan_views.frustum_rows(scan.points, query.pose_cw, query_K, image_hw))
-    return scan_views.scan_view(scan, rows, count, best, db.centroid[best])
+    rows = None if scan is None else np.union1d(
+        scan_views.frustum_rows(scan.points, db.pose_cw[best], db.K[best], image_hw),
+        scan_views.frustum_rows(scan.points, query.pose_cw, query_K, image_hw))
+    return scan_views.view_points(scan, rows, raw, colours, int(config.model.point.view_scan_points), best,
+                                  db.centroid[best])
 
 
 def _score(ranked: np.ndarray, label: np.ndarray) -> tuple[int, int]:

@@ -236,10 +236,10 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
         raw = benchmark.load_submap(entry.pointcloud_path)
         _, K = benchmark.load_image(entry.image_path, image_hw, entry.K)  # K scaled like the network input
         points, valid, centre = batching.fit_submap(raw, config.model.num_points, index)
-        colours = batching.fit_colours(_colours_for(config, entry.pointcloud_path, len(raw)), len(raw),
-                                       config.model.num_points, index)
+        raw_colours = _colours_for(config, entry.pointcloud_path, len(raw))
+        colours = batching.fit_colours(raw_colours, len(raw), config.model.num_points, index)
         pose = geometry.pose_in_frame_f64(entry.pose_cw, centre)  # the same camera in the host-centred frame
-        view_points = _scan_view(config, scans, area, entry, raw, index, centre)
+        view_points = _scan_view(config, scans, area, entry, raw, raw_colours, index, centre)
         out = jax.device_get(encode(params, points, valid, pose.astype(np.float32), K.astype(np.float32), colours,
                                     *view_points))
         centred, kept, point_desc, global_desc, mean, num_kept, view_grid, view_uv, kept_colours = out
@@ -264,20 +264,17 @@ def build_database(config: ml_collections.ConfigDict, params, area: str, *, chec
                        "num_kept": arrays["num_kept"].astype(np.int32)})
 
 
-def _scan_view(config: ml_collections.ConfigDict, scans: dict | None, area: str, entry, raw: np.ndarray, index: int,
-               centre: np.ndarray) -> scan_views.ScanView:
-    """What a submap's view is rendered from with model.point.view_image_source = "scan" (as the training
-    items', `batching._scan_view_of`, from the database camera alone); zero-size fields otherwise."""
+def _scan_view(config: ml_collections.ConfigDict, scans: dict | None, area: str, entry, raw: np.ndarray,
+               raw_colours: np.ndarray | None, index: int, centre: np.ndarray) -> scan_views.ScanView:
+    """What a submap's view is rendered from with model.point.view_image_source = "scan": the scan in its own
+    camera's frustum (`scan_views.view_points`); zero-size fields for other models."""
     if scans is None:
         return scan_views.empty()
-    count = int(config.model.point.view_scan_points)
     scan = scans.get(area)
-    if scan is None:  # no scan in this area: the submap's own points
-        return scan_views.submap_view(raw, benchmark.load_submap_colours(entry.pointcloud_path, len(raw)), count,
-                                      index, centre)
-    hw = batching.image_size(entry.image_path)
-    return scan_views.scan_view(scan, scan_views.frustum_rows(scan.points, entry.pose_cw, entry.K, hw), count, index,
-                                centre)
+    rows = None if scan is None else scan_views.frustum_rows(scan.points, entry.pose_cw, entry.K,
+                                                             batching.image_size(entry.image_path))
+    return scan_views.view_points(scan, rows, raw, raw_colours, int(config.model.point.view_scan_points), index,
+                                  centre)
 
 
 # ---------------------------------------------------------------------------- files

@@ -194,7 +194,8 @@ def test_visibility_evidence_feeds_the_patch_logits_match_quality_to_the_visibil
     np.testing.assert_array_equal(np.asarray(grad), 0.0)
     plain = heads.PatchClassifier((8,), cosine_scale=10.0, visibility_hidden=16)
     plain_params = plain.init(jax.random.key(3), points, patches, context=context)
-    unmoved = [np.asarray(plain.apply(plain_params, points, q, context=context))[:, 0] for q in (patches, patches[::-1] * 2)]
+    unmoved = [np.asarray(plain.apply(plain_params, points, q, context=context))[:, 0]
+               for q in (patches, patches[::-1] * 2)]
     np.testing.assert_allclose(unmoved[0], unmoved[1], atol=1e-6)  # without it, p(in image) ignores the patches
 
 

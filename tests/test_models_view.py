@@ -93,7 +93,8 @@ def test_render_view_depth_test_hides_far_points_seen_through_a_sparse_near_surf
     grid = np.arange(-1.5, 1.5, 0.01)
     far = np.stack(np.meshgrid(grid * 4, grid * 4), -1).reshape(-1, 2)[::2]
     near = np.stack(np.meshgrid(grid[::15], grid[::15]), -1).reshape(-1, 2) + 0.011  # off the pixel edges
-    points = np.concatenate([np.c_[far, np.full(len(far), 2.0)], np.c_[near, np.full(len(near), -1.0)]]).astype(np.float32)
+    points = np.concatenate([np.c_[far, np.full(len(far), 2.0)],
+                             np.c_[near, np.full(len(near), -1.0)]]).astype(np.float32)
     colours = np.concatenate([np.tile([1.0, -1.0, -1.0], (len(far), 1)), np.tile([-1.0, -1.0, 1.0], (len(near), 1))])
     colours, valid = colours.astype(np.float32), np.ones(len(points), bool)
     render = jax.jit(lambda *a, window: view.render_view(*a, image_hw=(64, 64), cell=1, fill_rounds=2,

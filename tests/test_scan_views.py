@@ -129,7 +129,8 @@ def test_positives_centre_the_scan_like_the_kept_points(scan_set):
         valid = batch.scan_valid[item]
         before, _ = geometry.project(jnp.asarray(batch.scan_points[item][valid]), batch.submap_pose[item],
                                      batch.submap_K[item])
-        after, _ = geometry.project(positives.scan_points[item][valid], positives.view_pose[item], positives.view_K[item])
+        after, _ = geometry.project(positives.scan_points[item][valid], positives.view_pose[item],
+                                    positives.view_K[item])
         np.testing.assert_allclose(np.asarray(after), np.asarray(before), rtol=1e-4, atol=2e-3)
         assert not np.asarray(positives.scan_points[item])[~valid].any()
         np.testing.assert_array_equal(np.asarray(positives.scan_colours[item]), batch.scan_colours[item])
@@ -147,8 +148,11 @@ def test_an_area_without_a_scan_draws_its_submaps_own_points(tiny_benchmark, tmp
         valid = batch.scan_valid[item]
         assert valid.sum() == min(len(raw), COUNT)
         world = batch.scan_points[item][valid].astype(np.float64) + centre
-        nearest = np.min(np.linalg.norm(world[:200, None] - raw[None], axis=-1), axis=1)
-        assert nearest.max() < 1e-5  # the submap's own points, in the item's frame
+        distance = np.linalg.norm(world[:200, None] - raw[None], axis=-1)
+        assert distance.min(1).max() < 1e-5  # the submap's own points, in the item's frame
+        colours = benchmark.load_submap_colours(no_scans.entries[positive].pointcloud_path, len(raw))
+        np.testing.assert_allclose(batch.scan_colours[item][valid][:200],  # with their own colours
+                                   (colours[distance.argmin(1)] / 255.0 - 0.5) / 0.5, atol=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -213,7 +217,8 @@ def test_the_training_loss_renders_the_items_scan(scan_model, scan_set):
     assert tuple(config.model.image_hw) == IMAGE_HW and config.model.num_points == NUM_POINTS
 
     def loss_of(data):
-        batch = batching.Batch(*(jnp.asarray(f) for f in batching.load_batch(data, *batching.batch_indices(data, 0, 0, 2))))
+        loaded = batching.load_batch(data, *batching.batch_indices(data, 0, 0, 2))
+        batch = batching.Batch(*(jnp.asarray(f) for f in loaded))
 
         def run(params, batch):
             positives = batching.prepare_positives(batch, image_hw=IMAGE_HW, budget=config.model.point_budget,

@@ -230,10 +230,10 @@ def _load_item(data: TrainingSet, query: int, positive: int):
     _, submap_K = benchmark.load_image(positive_entry.image_path, data.image_hw, positive_entry.K)
     points = benchmark.load_submap(positive_entry.pointcloud_path)
     padded, valid, centre = fit_submap(points, data.num_points, positive)
-    colours = None
+    raw_colours = None
     if data.has_colours:
-        colours = benchmark.load_submap_colours(positive_entry.pointcloud_path, len(points))
-    colours = fit_colours(colours, len(points), data.num_points, positive)
+        raw_colours = benchmark.load_submap_colours(positive_entry.pointcloud_path, len(points))
+    colours = fit_colours(raw_colours, len(points), data.num_points, positive)
     # The query's own submap (everything its camera sees, hidden points included) in the
     # positive's frame: a positive from behind a wall has no points of that wall, so IPR on the
     # positive alone would label it visible (measured: 14 of 60 items mostly mislabelled).
@@ -246,23 +246,19 @@ def _load_item(data: TrainingSet, query: int, positive: int):
     return (image, K.astype(np.float32), centred(query_entry.pose_cw).astype(np.float32),
             padded.astype(np.float32), valid, centred(positive_entry.pose_cw).astype(np.float32),
             submap_K.astype(np.float32), np.int32(data.area_of[query]), own, own_valid, colours,
-            *_scan_view_of(data, query, positive, points, centre))
+            *_scan_view_of(data, query, positive, points, raw_colours, centre))
 
 
-def _scan_view_of(data: TrainingSet, query: int, positive: int, points: np.ndarray,
+def _scan_view_of(data: TrainingSet, query: int, positive: int, points: np.ndarray, colours: np.ndarray | None,
                   centre: np.ndarray) -> scan_views.ScanView:
-    """The points the item's view is rendered from (`with_scans`), relative to the positive's centre."""
+    """The points the item's view is rendered from (`with_scans`): the scan in the positive's camera's and the
+    query's frustum (the training camera is blended between them), relative to the positive's centre."""
     if data.scan_count == 0:
         return scan_views.empty()
-    area = data.area_names[data.area_of[positive]]
-    seed = int(query) * len(data.entries) + int(positive)
-    scan = (data.scans or {}).get(area)
-    if scan is None:  # no scan in this area: the submap's own points
-        colours = benchmark.load_submap_colours(data.entries[positive].pointcloud_path, len(points)) \
-            if data.has_colours else None
-        return scan_views.submap_view(points, colours, data.scan_count, seed, centre)
-    rows = np.union1d(data.scan_rows[positive], data.scan_rows[query])
-    return scan_views.scan_view(scan, rows, data.scan_count, seed, centre)
+    scan = data.scans.get(data.area_names[data.area_of[positive]])
+    rows = None if scan is None else np.union1d(data.scan_rows[positive], data.scan_rows[query])
+    return scan_views.view_points(scan, rows, points, colours, data.scan_count,
+                                  int(query) * len(data.entries) + int(positive), centre)
 
 
 def with_scans(data: TrainingSet, root, count: int) -> TrainingSet:

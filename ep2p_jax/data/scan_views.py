@@ -71,6 +71,16 @@ def scan_view(scan: AreaScan, rows: np.ndarray, count: int, seed: int, origin: n
     return _padded(scan.points[rows].astype(np.float64) - np.asarray(origin, np.float64), scan.colours[rows], count)
 
 
+def view_points(scan: AreaScan | None, rows: np.ndarray | None, submap_points: np.ndarray,
+                submap_colours: np.ndarray | None, count: int, seed: int, origin: np.ndarray) -> ScanView:
+    """What a view is drawn from: `scan_view` of the scan's `rows` (the frustum rows of the cameras it is drawn
+    between, `frustum_rows`), or, for an area without a scan (None), `submap_view` of the submap's own points
+    f[N, 3] (world) and colours u8[N, 3] (None: grey). Training items, the database and the probes share it."""
+    if scan is None:
+        return submap_view(submap_points, submap_colours, count, seed, origin)
+    return scan_view(scan, rows, count, seed, origin)
+
+
 def submap_view(points: np.ndarray, colours: np.ndarray | None, count: int, seed: int,
                 origin: np.ndarray) -> ScanView:
     """The fallback of an area without a scan: the submap's own points f[N, 3] (world) and colours u8[N, 3]
@@ -92,7 +102,6 @@ def _padded(points: np.ndarray, colours: np.ndarray, count: int) -> ScanView:
     return ScanView(out_points, np.arange(count) < n, out_colours)
 
 
-def empty(batch: int | None = None) -> ScanView:
-    """No scan (model.point.view_image_source = "submap"): zero-size fields, f32[0, 3] (or [B, 0, 3])."""
-    lead = () if batch is None else (batch,)
-    return ScanView(np.zeros(lead + (0, 3), np.float32), np.zeros(lead + (0,), bool), np.zeros(lead + (0, 3), np.float32))
+def empty() -> ScanView:
+    """No scan (model.point.view_image_source = "submap"): zero-size fields f32[0, 3], bool[0], f32[0, 3]."""
+    return ScanView(np.zeros((0, 3), np.float32), np.zeros((0,), bool), np.zeros((0, 3), np.float32))

@@ -117,7 +117,6 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
 
 VIEW_FEATURES = view.VIEW_FEATURES  # re-exported: the encoder input width
 VIEW_FREQS = view.VIEW_FREQS
-SCAN_DEPTH_WINDOW = 3  # cells of the opening in render_view's depth test for the scan (~6 px at 2 px cells)
 view_features = view.view_features
 
 
@@ -206,7 +205,8 @@ class EP2PLoc(nn.Module):
             # at each point's projection there: a siamese cue, similar content gives similar features
             if point_config.view_image_source == "scan":
                 rendered = view.render_view(scan_points, scan_valid, scan_colours, view_pose, view_K, image_hw,
-                                            cell=int(point_config.view_render_cell), depth_window=SCAN_DEPTH_WINDOW)
+                                            cell=int(point_config.view_render_cell),
+                                            depth_window=view.SCAN_DEPTH_WINDOW)
             else:
                 rendered = view.render_view(points, aux["point_valid"], colours, view_pose, view_K, image_hw,
                                             cell=int(point_config.view_render_cell))

@@ -90,6 +90,7 @@ def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw
 
 DEPTH_SLACK = 0.03  # render_view's depth test (depth_window > 0): depth <= opened x (1 + slack) + margin
 DEPTH_MARGIN_M = 0.02
+SCAN_DEPTH_WINDOW = 3  # the depth test's opening for a scan (model.point.view_image_source = "scan"), in cells
 
 
 def _open_depth(depth: jax.Array, window: int) -> jax.Array:
