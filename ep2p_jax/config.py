@@ -230,6 +230,14 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(point.view_image_source == "submap" or int(config.eval.refine_rounds) == 0, "eval.refine_rounds",
          "0 with model.point.view_image_source='scan' (the render-and-compare rounds re-encode the database's kept "
          "points, which hold no scan)")
+    need(not config.eval.reclassify_pairs or ((point.view_features or point.view_image or point.view_prior)
+                                               and (point.colour_features or point.view_image)),
+         "eval.reclassify_pairs", "False unless the model reads its submaps from a camera (model.point.view_features "
+         "/ view_image / view_prior, with colours)")
+    need(not point.view_blend_input or point.view_features, "model.point.view_blend_input",
+         "False unless model.point.view_features is on (the blend enters with the view features)")
+    need(not point.view_blend_input or config.loss.render_pose_blend > 0, "model.point.view_blend_input",
+         "False unless loss.render_pose_blend > 0 (training would only ever show it t = 0)")
     need(int(point.view_cross_layers) >= 0, "model.point.view_cross_layers", "an integer >= 0 (0 = off)")
     need(int(point.view_cross_layers) == 0 or point.view_image, "model.point.view_cross_layers",
          "0 unless model.point.view_image is on (it attends to the rendered view)")
@@ -450,6 +458,9 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # guided rounds and no hill climbing (pose_search.search_pose's other_start_rounds: the flow aligns them
     # finely); -1 = each as the best one
     config.eval.flow_refine_start_rounds = -1
+    # ours: the evaluation also classifies each query's best-covering pair with that submap encoded from the
+    # localized pose (ep2p_jax/pair_reclassify.py; run.json's pair_reclassified_*); needs model.point.view_features
+    config.eval.reclassify_pairs = False
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

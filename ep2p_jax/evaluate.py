@@ -25,7 +25,7 @@ from tqdm import tqdm
 from ep2p_jax import compile_cache, compiled
 from ep2p_jax import config as config_lib
 from ep2p_jax import database as database_lib
-from ep2p_jax import eval_report, flow_map, geometry, metrics, pose_files
+from ep2p_jax import eval_report, flow_map, geometry, metrics, pair_reclassify, pose_files
 from ep2p_jax import localize as localize_lib
 from ep2p_jax.data import batching, benchmark
 from ep2p_jax.models.ep2p import EP2PLoc
@@ -159,6 +159,9 @@ def _compiled_pair_functions(part: ml_collections.FrozenConfigDict):
     return jax.jit(stages.encode), jax.jit(logits)
 
 
+PAIR_COUNTS = ("counted", "correct", "always_out", "in_image", "top1", "topk", "auc")  # `pair_statistics`' keys
+
+
 def pair_statistics(logits: np.ndarray, label: np.ndarray, valid: np.ndarray, top_k: int = TOP_K_PATCHES) -> dict:
     """Counts of one pair's classification: logits f[B, P + 1], label i32[B] (0 = not in image), valid bool[B].
 
@@ -180,12 +183,15 @@ def pair_statistics(logits: np.ndarray, label: np.ndarray, valid: np.ndarray, to
 
 def pair_statistics_of_query(config: ml_collections.ConfigDict, params, db: database_lib.Database, best: int,
                              pixels: np.ndarray, K: np.ndarray, own_submap: np.ndarray, pose_cw: np.ndarray,
-                             label_fn) -> dict:
+                             label_fn, encoding: tuple | None = None) -> dict:
     """`pair_statistics` of one query (its image pixels, K, own submap f[N, 3] and true pose)
-    against database submap `best` (the one covering most of its view), labels as in training."""
+    against database submap `best` (the one covering most of its view), labels as in training.
+    encoding: (point_desc, view_grid, view_uv) of `best` encoded otherwise (`pair_reclassify`); None = the
+    database's (from its own camera)."""
     encode, logits_fn = _pair_functions(config)
-    logits = np.asarray(logits_fn(params, db.point_desc[best].astype(np.float32), encode(params, pixels),
-                                  db.view_grid[best], db.view_uv[best]))
+    point_desc, view_grid, view_uv = encoding or (db.point_desc[best], db.view_grid[best], db.view_uv[best])
+    logits = np.asarray(logits_fn(params, np.asarray(point_desc, np.float32), encode(params, pixels),
+                                  view_grid, view_uv))
     own, own_valid = batching.submap_in_frame(own_submap, config.model.num_points, 0, db.centroid[best])
     label, _ = jax.device_get(label_fn(db.points[best][None], db.valid[best][None],
                                        _local_pose(pose_cw, db.centroid[best]).astype(np.float32),
@@ -193,23 +199,24 @@ def pair_statistics_of_query(config: ml_collections.ConfigDict, params, db: data
     return pair_statistics(logits, label[0], db.valid[best])
 
 
-def pair_accuracies(config: ml_collections.ConfigDict, per_query: list[dict]) -> dict:
+def pair_accuracies(config: ml_collections.ConfigDict, per_query: list[dict], prefix: str = "pair_") -> dict:
     """run.json's `pair_*` entries (percentages) from the `pair_statistics_of_query` of the held-out
     queries that a database submap covers (>= data.positive_min_coverage): the patch classifier on
     pairs as training sees them. Retrieval does not enter (the table-4 numbers are over the
     retrieved submaps, mostly other places); the visibility AUC is the mean over pairs that have
     in-image and other points."""
     if not per_query:
-        return {"pair_queries": 0}
+        return {f"{prefix}queries": 0}
     totals = {k: sum(stats[k] for stats in per_query) for k in per_query[0] if k != "auc"}
     num_patches = int(np.prod(EP2PLoc(config.model).patch_grid(tuple(config.model.image_hw))))
     finite = [stats["auc"] for stats in per_query if np.isfinite(stats["auc"])]
-    return {"pair_queries": len(per_query), "pair_patch_accuracy": metrics.ratio(totals["correct"], totals["counted"]),
-            "pair_patch_accuracy_always_not_in_image": metrics.ratio(totals["always_out"], totals["counted"]),
-            "pair_patch_accuracy_in_image": metrics.ratio(totals["top1"], totals["in_image"]),
-            f"pair_patch_top{TOP_K_PATCHES}_in_image": metrics.ratio(totals["topk"], totals["in_image"]),
-            f"pair_patch_chance_top{TOP_K_PATCHES}": 100.0 * min(TOP_K_PATCHES, num_patches) / num_patches,
-            "pair_visibility_auc": float(np.mean(finite)) if finite else float("nan")}
+    return {f"{prefix}queries": len(per_query),
+            f"{prefix}patch_accuracy": metrics.ratio(totals["correct"], totals["counted"]),
+            f"{prefix}patch_accuracy_always_not_in_image": metrics.ratio(totals["always_out"], totals["counted"]),
+            f"{prefix}patch_accuracy_in_image": metrics.ratio(totals["top1"], totals["in_image"]),
+            f"{prefix}patch_top{TOP_K_PATCHES}_in_image": metrics.ratio(totals["topk"], totals["in_image"]),
+            f"{prefix}patch_chance_top{TOP_K_PATCHES}": 100.0 * min(TOP_K_PATCHES, num_patches) / num_patches,
+            f"{prefix}visibility_auc": float(np.mean(finite)) if finite else float("nan")}
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -262,7 +269,10 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
     samples = None if registration else coverage_samples(db)
     if samples is not None:  # on the device once, not with every query's coverage
         samples = (jnp.asarray(samples[0], jnp.float32), samples[1])
-    rows, coverage, distances, reported, pairs = [], [], [], [], []
+    # eval.reclassify_pairs: each pair also classified with its submap encoded from the localized pose
+    reencode = pair_reclassify.PairReencoder(config, params, db) \
+        if config.eval.reclassify_pairs and not registration else None
+    rows, coverage, distances, reported, pairs, repairs = [], [], [], [], [], []
     counts = PointCounts()
     # one pass: each query's image and own submap are loaded once, for its pose, counts and pair
     for index, (area, entry) in enumerate(tqdm(queries, desc=f"evaluate {variant}", disable=not progress)):
@@ -283,6 +293,11 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
             if coverage[-1][best] >= config.data.positive_min_coverage:
                 pairs.append(pair_statistics_of_query(config, params, db, best, pixels, K, own_submap, entry.pose_cw,
                                                       label_fn))
+                if reencode is not None and np.all(np.isfinite(pose)):
+                    repairs.append({**pair_statistics_of_query(config, params, db, best, pixels, K, own_submap,
+                                                               entry.pose_cw, label_fn, reencode(best, pose, K)),
+                                    "query": index, "position_err_m": position_err,
+                                    "rotation_err_deg": rotation_err, "first_correct": pairs[-1]["correct"]})
             distances.append(np.asarray(out.global_dist))
         rows.append({"area": area, "image": os.path.relpath(entry.image_path, root), "position_err_m": position_err,
                      "rotation_err_deg": rotation_err, "success": bool(out.success),
@@ -301,6 +316,10 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
             row["top1_covers"] = bool(q_covers[q_rank[0]])
     results = summarise(rows, test_areas, counts, candidates, recall_at_k)
     pairs = {} if registration else pair_accuracies(config, pairs)
+    if reencode is not None:  # with each pair's counts and its query's pose errors, for reading by error
+        counts_only = [{k: r[k] for k in PAIR_COUNTS} for r in repairs]
+        pairs.update(pair_accuracies(config, counts_only, prefix="pair_reclassified_"))
+        pairs["pair_reclassified_per_query"] = repairs
     out_dir = output_dir(workdir, variant)
     meta = {"variant": variant, "checkpoint_step": step,
             "patch_accuracy_always_not_in_image": metrics.ratio(counts.always_not_in_image_correct, counts.points),

@@ -357,8 +357,9 @@ def make_reclassify(model: EP2PLoc) -> Callable:
         def one(args):
             points, valid, colours, origin = args
             camera = geometry.pose_in_frame(pose_local, origin)  # the estimate in this submap's frame
+            # the camera is the estimate of the query's pose: blend 1 (model.point.view_blend_input)
             encoding = model.apply(params, points, valid, colours.astype(jnp.float32), camera, K,
-                                   method=EP2PLoc.encode_points)
+                                   view_blend=jnp.ones((), jnp.float32), method=EP2PLoc.encode_points)
             logits = model.apply(params, encoding.point_desc, image.patch_desc, image.global_desc, encoding.view_grid,
                                  encoding.view_uv, method=EP2PLoc.classify_patches)
             return jax.nn.log_softmax(logits, -1)

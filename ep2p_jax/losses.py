@@ -347,6 +347,14 @@ def view_prior_factors(item_rngs: jax.Array, dropout: float) -> jax.Array:
     return (draw >= dropout).astype(jnp.float32)
 
 
+def view_blend_fraction(rng: jax.Array, *, most: float, least: float = 0.0, dtype=jnp.float32) -> jax.Array:
+    """The t ~ U(least, most) of `blended_view_pose` for the same key (model.point.view_blend_input reads it)."""
+    u = jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), dtype)
+    # least 0 traces the program the plain blend always had (an extra add could change XLA's fusion and the
+    # last bits of the main job's training)
+    return most * u if least == 0 else least + (most - least) * u
+
+
 def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, *, most: float,
                       jitter_m: float = 0.0, jitter_deg: float = 0.0, least: float = 0.0) -> jax.Array:
     """The camera the point encoder renders and projects from (loss.render_pose_blend): the submap's
@@ -355,11 +363,8 @@ def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, 
     (loss.render_pose_jitter_m / _deg) its centre moved by up to jitter_m and its orientation turned by up
     to jitter_deg, uniform magnitudes in random directions. At test time the same encoder is given the
     current pose estimate (pose refinement), whose error has any direction."""
-    u = jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), view_pose.dtype)
-    # least 0 traces the program the plain blend always had (an extra add could change XLA's fusion and the
-    # last bits of the main job's training)
-    t = most * u if least == 0 else least + (most - least) * u
-    pose = geometry.blend_poses(view_pose, pose_gt, t)
+    pose = geometry.blend_poses(view_pose, pose_gt, view_blend_fraction(rng, most=most, least=least,
+                                                                        dtype=view_pose.dtype))
     if jitter_m <= 0 and jitter_deg <= 0:
         return pose
     key_move, key_turn = jax.random.split(jax.random.fold_in(rng, RENDER_JITTER_STREAM))
@@ -400,12 +405,17 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
     # drifting through Adam and the PnP (vmapped batches of 1 and 2 round differently).
     scan = ep2p.renders_scan(config.model)
 
+    blend_input = bool(config.model.point.view_blend_input)
+
     def encode(item):
-        image, points, valid, colours, view_pose, view_K, prior_factor, scan_points, scan_valid, scan_colours = item
+        (image, points, valid, colours, view_pose, view_K, prior_factor, scan_points, scan_valid, scan_colours,
+         blend) = item
         scan_args = (scan_points, scan_valid, scan_colours) if scan else ()
+        # the blend only where the model reads it: the other models' programs stay as they were
+        blend_args = {"view_blend": blend} if blend_input else {}
         return (model.apply(params, image, method=EP2PLoc.encode_image),
                 model.apply(params, points, valid, colours, view_pose, view_K, prior_factor, *scan_args,
-                            method=EP2PLoc.encode_points))
+                            **blend_args, method=EP2PLoc.encode_points))
 
     view_pose = positives.view_pose
     if config.loss.render_pose_blend > 0:  # render-and-compare training: the view camera nearer the query
@@ -414,12 +424,16 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
             jitter_m=float(config.loss.render_pose_jitter_m), jitter_deg=float(config.loss.render_pose_jitter_deg),
             least=float(config.loss.render_pose_blend_least)))(
             positives.view_pose, positives.pose_gt, item_rngs)
+    blend = None  # model.point.view_blend_input: each item's t (the database camera's 0 without a blend)
+    if blend_input:
+        blend = jax.vmap(functools.partial(view_blend_fraction, most=float(config.loss.render_pose_blend),
+                                           least=float(config.loss.render_pose_blend_least)))(item_rngs)
     # None (no dropout) leaves the encoder's program as it was without the key
     prior_factor = view_prior_factors(item_rngs, float(config.loss.view_prior_dropout)) \
         if config.loss.view_prior_dropout > 0 else None
     image_enc, point_enc = jax.lax.map(encode, (images, positives.points, positives.valid, positives.colours,
                                                 view_pose, positives.view_K, prior_factor, positives.scan_points,
-                                                positives.scan_valid, positives.scan_colours))
+                                                positives.scan_valid, positives.scan_colours, blend))
 
     all_global, all_area = point_enc.global_desc, area
     if axis_name is not None:

@@ -232,3 +232,22 @@ def test_the_training_loss_renders_the_items_scan(scan_model, scan_set):
     assert loss_of(scanned).shape == ()
     with pytest.raises(ValueError, match="batching.with_scans"):
         loss_of(plain)
+
+
+def test_a_pair_encoded_again_from_its_own_camera_is_the_databases_encoding(scan_model):
+    """pair_reclassify.PairReencoder at a submap's own camera draws the same scan crop and gives the
+    database's descriptors (f16 storage); from another camera they differ."""
+    from ep2p_jax import database, pair_reclassify
+
+    config, _, params = scan_model
+    built = database.build_database(config, params, "area_3", checkpoint_step=0, progress=False)
+    reencode = pair_reclassify.PairReencoder(config, params, built)
+    for best in (0, len(built.pose_cw) // 2):
+        desc, _, _ = reencode(best, built.pose_cw[best], built.K[best])
+        stored = built.point_desc[best].astype(np.float32)
+        kept = built.valid[best]
+        np.testing.assert_allclose(desc[kept], stored[kept], atol=3e-3)
+        moved = built.pose_cw[best].copy()
+        moved[:3, 3] += (0.5, 0.0, 0.3)
+        other, _, _ = reencode(best, moved, built.K[best])
+        assert np.median(np.abs(other[kept] - stored[kept]).max(-1)) > 1e-3

@@ -54,6 +54,11 @@ def full() -> ml_collections.ConfigDict:
     c.point.view_image_source = "submap"
     c.point.view_scan_points = 32768
     c.point.view_render_cell = 4  # pixels per rendered cell (4: 32 x 32 cells at 128 px)
+    # ours, with view_features: the encoder also reads how far its view camera was moved from the submap's own
+    # toward the query's pose, t in [0, 1] (training: loss.render_pose_blend's draw; the database: 0; a
+    # reclassification from a pose estimate: 1), and whether each point projects inside that view, times t
+    # (models.view.blend_features): at t = 1 "inside the view" is nearly "in the image"
+    c.point.view_blend_input = False
     # ours: the distance between each point's projection in that view and each query patch as a prior
     # in the patch logits (models.view.view_prior_features: a cosine kernel through the descriptors'
     # last VIEW_PRIOR_DIMS dimensions, width learned); needs nothing but the view's camera

@@ -112,7 +112,7 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
         out_dim=content_dim(c), voxel_budgets=tuple(p.voxel_budgets),
         coordinate_scale=p.coordinate_scale, colour_features=p.colour_features,
-        view_features=VIEW_FEATURES if p.view_features else 0)
+        view_features=(VIEW_FEATURES + (view.BLEND_FEATURES if p.view_blend_input else 0)) if p.view_features else 0)
 
 
 VIEW_FEATURES = view.VIEW_FEATURES  # re-exported: the encoder input width
@@ -180,10 +180,13 @@ class EP2PLoc(nn.Module):
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
                       view_pose: jax.Array | None = None, view_K: jax.Array | None = None,
                       prior_factor: jax.Array | None = None, scan_points: jax.Array | None = None,
-                      scan_valid: jax.Array | None = None, scan_colours: jax.Array | None = None) -> PointEncoding:
+                      scan_valid: jax.Array | None = None, scan_colours: jax.Array | None = None,
+                      view_blend: jax.Array | None = None) -> PointEncoding:
         """scan_points f32[N, 3] / scan_valid bool[N] / scan_colours f32[N, 3] in [-1, 1]: what the view is
         rendered from with model.point.view_image_source = "scan" (the area's scan around the view, in the
-        frame of `points`; data.scan_views); not read otherwise."""
+        frame of `points`; data.scan_views); not read otherwise. view_blend f32[] (model.point.view_blend_input;
+        None = 0, the submap's own camera): how far view_pose was moved toward the query's pose
+        (`view.blend_features`)."""
         point_config, image_hw = self.config.point, tuple(self.config.image_hw)
         view_grid = view_uv = None
         wants_view = any(point_config[key] for key in ("view_features", "view_image", "view_prior"))
@@ -196,6 +199,10 @@ class EP2PLoc(nn.Module):
                              "(N >= 1), scan_valid bool[N] and scan_colours f32[N, 3] (data.scan_views; training: "
                              "batching.with_scans)")
         features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.view_features else None
+        if point_config.view_features and point_config.view_blend_input:
+            blend = jnp.zeros((), jnp.float32) if view_blend is None else view_blend
+            features = jnp.concatenate([features, view.blend_features(points, valid, view_pose, view_K, image_hw,
+                                                                      blend)], -1)
         point_desc, aux = self.point_encoder(points, valid, colours if point_config.colour_features else None,
                                              features)
         if point_config.view_image:

@@ -33,6 +33,24 @@ def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: ja
     return jnp.concatenate([scaled, d, heads.positional_encoding(scaled, VIEW_FREQS)], -1) * valid[:, None]
 
 
+BLEND_FEATURES = 2  # `blend_features`' width (model.point.view_blend_input)
+
+
+def blend_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array,
+                   image_hw: tuple[int, int], blend: jax.Array) -> jax.Array:
+    """[t, t x inside] per point: f32[M, BLEND_FEATURES] (0 where not valid), t = blend f32[] the fraction of
+    the way the view camera pose_cw was moved from the submap's own toward the query's pose (0: the database
+    camera; 1: the query's pose, or an estimate of it), inside = the point lies in front of that camera
+    (depth > 5 cm) and projects inside its image (pixel centres at integers). Arguments as `view_features`.
+    At t = 1 a point inside the view is in the query image unless something hides it."""
+    h, w = image_hw
+    uv, depth = geometry.project(points, pose_cw, K)
+    inside = ((depth > 0.05) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5)
+              & (uv[:, 1] < h - 0.5)).astype(jnp.float32)
+    t = jnp.broadcast_to(jnp.asarray(blend, jnp.float32), inside.shape)
+    return jnp.stack([t, t * inside], -1) * valid[:, None]
+
+
 def view_prior_features(uv: jax.Array, image_hw: tuple[int, int]) -> jax.Array:
     """[cos wx u, sin wx u, cos wy v, sin wy v] of pixel positions uv f[..., 2], w = pi / (2 x size):
     f[..., VIEW_PRIOR_DIMS]. The dot product of two rows is cos(wx du) + cos(wy dv), a kernel of the

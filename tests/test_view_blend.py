@@ -1,0 +1,144 @@
+"""The view camera's blend toward the query as model input (model.point.view_blend_input, models/view.py's
+`blend_features`) and the pair encoded again from a pose estimate (ep2p_jax/pair_reclassify.py)."""
+
+import os
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ep2p_jax import config as config_lib
+from ep2p_jax import geometry, losses
+from ep2p_jax.models import view
+from ep2p_jax.models.ep2p import EP2PLoc
+
+IMAGE_HW = (48, 64)
+
+
+def _tiny(**point):
+    config = config_lib.load_config_file(os.path.join(os.path.dirname(os.path.dirname(__file__)), "experiments",
+                                                      "tiny.py"))
+    for key, value in point.items():
+        config.model.point[key] = value
+    config.loss.render_pose_blend = 1.0
+    return config
+
+
+def test_blend_features_are_t_and_t_times_inside_opencvs_projection():
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-4, 4, (500, 3)).astype(np.float32)
+    valid = rng.random(500) > 0.1
+    rotation, _ = cv2.Rodrigues(rng.normal(0, 0.4, 3))
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, (0.2, -0.1, 3.0)
+    K = np.array([[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]])
+    uv, _ = cv2.projectPoints(points.astype(np.float64), cv2.Rodrigues(rotation)[0], pose[:3, 3], K, None)
+    uv = uv[:, 0]
+    depth = points @ rotation.T[:, 2] + pose[2, 3]
+    inside = (depth > 0.05) & (uv[:, 0] >= -0.5) & (uv[:, 0] < IMAGE_HW[1] - 0.5) & (uv[:, 1] >= -0.5) \
+        & (uv[:, 1] < IMAGE_HW[0] - 0.5)
+    assert 50 < inside.sum() < 450  # both kinds present
+    for t in (0.0, 0.3, 1.0):
+        got = np.asarray(view.blend_features(jnp.asarray(points), jnp.asarray(valid), jnp.asarray(pose, jnp.float32),
+                                             jnp.asarray(K, jnp.float32), IMAGE_HW, jnp.float32(t)))
+        assert got.shape == (500, view.BLEND_FEATURES)
+        np.testing.assert_allclose(got[:, 0], t * valid, atol=1e-7)
+        np.testing.assert_allclose(got[:, 1], t * (inside & valid), atol=1e-7)
+
+
+def test_the_blend_fraction_is_the_one_the_view_pose_moves_by():
+    own = np.asarray(geometry.make_pose(jnp.eye(3), jnp.zeros(3)))
+    rotation, _ = cv2.Rodrigues(np.array([0.1, 0.5, -0.2]))
+    truth = np.asarray(geometry.make_pose(jnp.asarray(rotation, jnp.float32), jnp.array([1.0, -2.0, 0.5])))
+    for least in (0.0, -0.5):
+        for seed in range(4):
+            key = jax.random.PRNGKey(seed)
+            t = losses.view_blend_fraction(key, most=0.8, least=least)
+            assert least <= float(t) <= 0.8
+            np.testing.assert_allclose(
+                losses.blended_view_pose(jnp.asarray(own), jnp.asarray(truth), key, most=0.8, least=least),
+                geometry.blend_poses(jnp.asarray(own), jnp.asarray(truth), t), atol=1e-6)
+
+
+def test_view_blend_input_validation():
+    bad = _tiny(view_blend_input=True)  # no view features
+    with pytest.raises(ValueError, match="model.point.view_blend_input"):
+        config_lib.validate(bad)
+    no_blend = _tiny(view_blend_input=True, view_features=True)
+    no_blend.loss.render_pose_blend = 0.0
+    with pytest.raises(ValueError, match="model.point.view_blend_input"):
+        config_lib.validate(no_blend)
+    config_lib.validate(_tiny(view_blend_input=True, view_features=True))
+    geometry_only = _tiny()
+    geometry_only.eval.reclassify_pairs = True
+    with pytest.raises(ValueError, match="eval.reclassify_pairs"):
+        config_lib.validate(geometry_only)
+
+
+@pytest.fixture(scope="module")
+def blend_model():
+    config = _tiny(view_blend_input=True, view_features=True)
+    model = EP2PLoc(config.model)
+    return config, model, model.init_params(jax.random.PRNGKey(1))
+
+
+def test_the_encoder_reads_the_blend_and_none_is_the_database_cameras_zero(blend_model):
+    config, model, params = blend_model
+    rng = np.random.default_rng(0)
+    points = jnp.asarray(rng.uniform(-3, 3, (model.config.point_budget, 3)), jnp.float32)
+    valid = jnp.ones(points.shape[:1], bool)
+    K = jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
+    pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 4.0]))
+
+    def encode(blend):
+        extra = {} if blend is None else {"view_blend": jnp.float32(blend)}
+        return np.asarray(model.apply(params, points, valid, None, pose, K, **extra,
+                                      method=EP2PLoc.encode_points).point_desc)
+
+    default, zero, one = encode(None), encode(0.0), encode(1.0)
+    np.testing.assert_array_equal(default, zero)
+    assert np.abs(one - zero).max() > 1e-3
+
+
+def test_the_training_loss_passes_each_items_drawn_blend(blend_model, monkeypatch):
+    """total_loss gives the encoder the t of `view_blend_fraction` (traced: jax.eval_shape, no compile)."""
+    config, model, params = blend_model
+    seen = []
+    real = view.blend_features
+
+    def spy(points, valid, pose_cw, K, image_hw, blend):
+        seen.append(blend)
+        return real(points, valid, pose_cw, K, image_hw, blend)
+
+    monkeypatch.setattr(view, "blend_features", spy)
+    drawn = []
+    real_fraction = losses.view_blend_fraction
+
+    def fraction(rng, **kwargs):
+        drawn.append(kwargs)
+        return real_fraction(rng, **kwargs)
+
+    monkeypatch.setattr(losses, "view_blend_fraction", fraction)
+    from ep2p_jax.data import batching
+
+    budget, height, width = model.config.point_budget, *model.config.image_hw
+    two = lambda x: jnp.broadcast_to(x, (2,) + x.shape)  # noqa: E731
+    rng = np.random.default_rng(2)
+    points = jnp.asarray(rng.uniform(-3, 3, (budget, 3)), jnp.float32)
+    positives = batching.Positives(
+        points=two(points), valid=two(jnp.ones((budget,), bool)),
+        pose_gt=two(geometry.make_pose(jnp.eye(3), jnp.array([0.5, 0.0, 4.0]))),
+        patch_label=two(jnp.zeros((budget,), jnp.int32)), uv=two(jnp.zeros((budget, 2))),
+        num_kept=two(jnp.int32(budget)), colours=two(jnp.zeros((budget, 3))),
+        view_pose=two(geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 4.0]))),
+        view_K=two(jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])),
+        scan_points=jnp.zeros((2, 0, 3)), scan_valid=jnp.zeros((2, 0), bool), scan_colours=jnp.zeros((2, 0, 3)))
+    shape = jax.eval_shape(lambda p: losses.total_loss(
+        p, model, jnp.zeros((2, height, width, 3)), jnp.tile(jnp.eye(3), (2, 1, 1)), jnp.zeros((2,), jnp.int32),
+        positives, jax.random.split(jax.random.PRNGKey(0), 2), config,
+        kl_state=(jnp.zeros(()), jnp.zeros((), jnp.int32)))[0], params)
+    assert shape.shape == ()
+    assert drawn and drawn[0]["most"] == 1.0
+    assert seen and all(isinstance(b, jax.core.Tracer) for b in seen)  # the draw, not the default constant
