@@ -234,6 +234,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
                                                and (point.colour_features or point.view_image)),
          "eval.reclassify_pairs", "False unless the model reads its submaps from a camera (model.point.view_features "
          "/ view_image / view_prior, with colours)")
+    need(int(config.eval.reclassify_min_inliers) >= 0, "eval.reclassify_min_inliers", "an integer >= 0")
     need(not point.view_blend_input or point.view_features, "model.point.view_blend_input",
          "False unless model.point.view_features is on (the blend enters with the view features)")
     need(not point.view_blend_input or config.loss.render_pose_blend > 0, "model.point.view_blend_input",
@@ -459,8 +460,12 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # finely); -1 = each as the best one
     config.eval.flow_refine_start_rounds = -1
     # ours: the evaluation also classifies each query's best-covering pair with that submap encoded from the
-    # localized pose (ep2p_jax/pair_reclassify.py; run.json's pair_reclassified_*); needs model.point.view_features
+    # localized pose (ep2p_jax/pair_reclassify.py; run.json's pair_reclassified_*); needs a model that reads a camera
     config.eval.reclassify_pairs = False
+    # eval.reclassify_pairs: only the pairs whose query's localization reports at least this many inliers (the flow
+    # refinement's RANSAC inliers with eval.flow_refine_rounds) are classified from the estimate; the others keep
+    # the database's classification; 0 = every pair with a finite estimate
+    config.eval.reclassify_min_inliers = 0
     config.eval.ipr = True
     config.eval.registration = False  # True: each query against its own submap only (paper table 2)
     # ours; "in_image" = the paper's reading: the points classified into a patch, the most likely in

@@ -199,6 +199,12 @@ def pair_statistics_of_query(config: ml_collections.ConfigDict, params, db: data
     return pair_statistics(logits, label[0], db.valid[best])
 
 
+def trusts_estimate(config: ml_collections.ConfigDict, pose: np.ndarray, inliers: int) -> bool:
+    """eval.reclassify_pairs: whether a query's pair is classified from its estimate f64[4, 4] (finite, and the
+    localizer's inliers >= eval.reclassify_min_inliers) rather than from the database's own camera."""
+    return bool(np.all(np.isfinite(pose))) and inliers >= int(config.eval.reclassify_min_inliers)
+
+
 def pair_accuracies(config: ml_collections.ConfigDict, per_query: list[dict], prefix: str = "pair_") -> dict:
     """run.json's `pair_*` entries (percentages) from the `pair_statistics_of_query` of the held-out
     queries that a database submap covers (>= data.positive_min_coverage): the patch classifier on
@@ -293,11 +299,13 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, *, progress: bool 
             if coverage[-1][best] >= config.data.positive_min_coverage:
                 pairs.append(pair_statistics_of_query(config, params, db, best, pixels, K, own_submap, entry.pose_cw,
                                                       label_fn))
-                if reencode is not None and np.all(np.isfinite(pose)):
-                    repairs.append({**pair_statistics_of_query(config, params, db, best, pixels, K, own_submap,
-                                                               entry.pose_cw, label_fn, reencode(best, pose, K)),
-                                    "query": index, "position_err_m": position_err,
-                                    "rotation_err_deg": rotation_err, "first_correct": pairs[-1]["correct"]})
+                if reencode is not None:
+                    trusted = trusts_estimate(config, pose, int(out.inliers))
+                    stats = pair_statistics_of_query(config, params, db, best, pixels, K, own_submap, entry.pose_cw,
+                                                     label_fn, reencode(best, pose, K)) if trusted else pairs[-1]
+                    repairs.append({**stats, "query": index, "reclassified": trusted, "inliers": int(out.inliers),
+                                    "position_err_m": position_err, "rotation_err_deg": rotation_err,
+                                    "first_correct": pairs[-1]["correct"]})
             distances.append(np.asarray(out.global_dist))
         rows.append({"area": area, "image": os.path.relpath(entry.image_path, root), "position_err_m": position_err,
                      "rotation_err_deg": rotation_err, "success": bool(out.success),

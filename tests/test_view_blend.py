@@ -142,3 +142,23 @@ def test_the_training_loss_passes_each_items_drawn_blend(blend_model, monkeypatc
     assert shape.shape == ()
     assert drawn and drawn[0]["most"] == 1.0
     assert seen and all(isinstance(b, jax.core.Tracer) for b in seen)  # the draw, not the default constant
+
+
+def test_pair_accuracies_of_the_reclassified_pairs_and_which_estimates_are_trusted():
+    from ep2p_jax import evaluate
+
+    config = _tiny()
+    per_query = [{"counted": 10, "correct": 7, "always_out": 5, "in_image": 5, "top1": 2, "topk": 4, "auc": 0.5},
+                 {"counted": 10, "correct": 4, "always_out": 6, "in_image": 4, "top1": 1, "topk": 2,
+                  "auc": float("nan")}]
+    got = evaluate.pair_accuracies(config, per_query, prefix="pair_reclassified_")
+    assert got["pair_reclassified_queries"] == 2
+    assert got["pair_reclassified_patch_accuracy"] == pytest.approx(55.0)
+    assert got["pair_reclassified_patch_accuracy_always_not_in_image"] == pytest.approx(55.0)
+    assert got["pair_reclassified_patch_accuracy_in_image"] == pytest.approx(100.0 * 3 / 9)
+    assert got["pair_reclassified_visibility_auc"] == pytest.approx(0.5)
+    assert not any(key.startswith("pair_patch") for key in got)
+    config.eval.reclassify_min_inliers = 100
+    pose = np.eye(4)
+    assert evaluate.trusts_estimate(config, pose, 100) and not evaluate.trusts_estimate(config, pose, 99)
+    assert not evaluate.trusts_estimate(config, np.full((4, 4), np.nan), 10_000)
