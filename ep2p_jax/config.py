@@ -168,6 +168,10 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(int(data.own_positive_steps) >= 0, "data.own_positive_steps", "a step >= 0 (0 = off)")
     for key in ("visibility_hidden", "cross_attention_heads"):
         need(int(config.model.heads[key]) >= 0, f"model.heads.{key}", "an integer >= 0 (0 = off)")
+    need(not config.model.heads.visibility_blend or (int(config.model.heads.visibility_hidden) > 0
+                                                     and config.model.point.view_blend_input),
+         "model.heads.visibility_blend", "False unless model.heads.visibility_hidden > 0 and "
+         "model.point.view_blend_input (it feeds that head the blend)")
     need(not config.model.heads.visibility_evidence or int(config.model.heads.visibility_hidden) > 0,
          "model.heads.visibility_evidence", "False unless model.heads.visibility_hidden > 0 (it feeds that head)")
     pretrained = config.model.image.pretrained
@@ -245,7 +249,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     from ep2p_jax.models import ep2p  # the encoders' output width
 
     content = ep2p.content_dim(config.model)
-    need(int(point.view_cross_heads) >= 1 and content % int(point.view_cross_heads) == 0, "model.point.view_cross_heads",
+    need(int(point.view_cross_layers) == 0 or (int(point.view_cross_heads) >= 1
+                                                and content % int(point.view_cross_heads) == 0),
+         "model.point.view_cross_heads",
          f"a divisor of the descriptors' content dimensions ({content})")
 
 

@@ -162,3 +162,39 @@ def test_pair_accuracies_of_the_reclassified_pairs_and_which_estimates_are_trust
     pose = np.eye(4)
     assert evaluate.trusts_estimate(config, pose, 100) and not evaluate.trusts_estimate(config, pose, 99)
     assert not evaluate.trusts_estimate(config, np.full((4, 4), np.nan), 10_000)
+
+
+def test_visibility_blend_rides_in_the_descriptor_and_moves_only_the_visibility():
+    """model.heads.visibility_blend: the point descriptor's last dimensions are `blend_features`, the patches'
+    are 0, so with the same content the patch distribution given "in image" is unchanged by the blend and only
+    p(in image) moves."""
+    config = _tiny(view_blend_input=True, view_features=True)
+    config.model.heads.visibility_hidden = 16
+    config.model.heads.visibility_blend = True
+    config_lib.validate(config)
+    model = EP2PLoc(config.model)
+    params = model.init_params(jax.random.PRNGKey(2))
+    rng = np.random.default_rng(1)
+    points = jnp.asarray(rng.uniform(-3, 3, (model.config.point_budget, 3)), jnp.float32)
+    valid = jnp.ones(points.shape[:1], bool)
+    K = jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
+    pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 3.0]))
+    image = model.apply(params, jnp.asarray(rng.uniform(-1, 1, (*model.config.image_hw, 3)), jnp.float32),
+                        method=EP2PLoc.encode_image)
+    width = view.BLEND_FEATURES
+    np.testing.assert_array_equal(np.asarray(image.patch_desc[:, -width:]), 0.0)
+    desc = model.apply(params, points, valid, None, pose, K, view_blend=jnp.float32(1.0),
+                       method=EP2PLoc.encode_points).point_desc
+    np.testing.assert_allclose(desc[:, -width:], view.blend_features(points, valid, pose, K,
+                                                                     tuple(model.config.image_hw), 1.0))
+    assert 0 < float(jnp.sum(desc[:, -1])) < desc.shape[0]  # inside and outside points
+
+    def classify(blend_dims):
+        d = desc.at[:, -width:].set(blend_dims)
+        log_p = model.apply(params, d, image.patch_desc, image.global_desc, method=EP2PLoc.classify_patches)
+        return np.asarray(log_p[:, 0]), np.asarray(jax.nn.log_softmax(log_p[:, 1:], -1))
+
+    out_a, patches_a = classify(0.0)
+    out_b, patches_b = classify(1.0)
+    np.testing.assert_allclose(patches_a, patches_b, atol=1e-5)
+    assert np.abs(out_a - out_b).max() > 1e-3

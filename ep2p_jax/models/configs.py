@@ -94,6 +94,10 @@ def full() -> ml_collections.ConfigDict:
     # ours, with visibility_hidden: the visibility logit also reads the point's matching evidence over the patches
     # (heads.matching_evidence: log-sum-exp, maximum, entropy of its patch logits; gradient stopped)
     c.heads.visibility_evidence = False
+    # ours, with visibility_hidden and point.view_blend_input: the point descriptor's last view.BLEND_FEATURES
+    # dimensions carry [t, t x inside the view] (the patches' are 0 there), so the visibility logit reads the
+    # view camera's blend and frustum directly instead of through the point encoder
+    c.heads.visibility_blend = False
     # ours, 0 = off: heads of a cross-attention layer from points to patch descriptors before the
     # classifier (heads.PatchClassifier; the paper's points never see the image)
     c.heads.cross_attention_heads = 0

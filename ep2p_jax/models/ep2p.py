@@ -92,8 +92,10 @@ def compact_points(points: jax.Array, keep: jax.Array, budget: int) -> tuple[jax
 
 
 def content_dim(c: ml_collections.ConfigDict) -> int:
-    """Descriptor dimensions the encoders write: all of descriptor_dim, less the view prior's."""
-    return c.descriptor_dim - (view.VIEW_PRIOR_DIMS if c.point.view_prior else 0)
+    """Descriptor dimensions the encoders write: all of descriptor_dim, less the view prior's and the
+    visibility blend's (model.heads.visibility_blend)."""
+    return (c.descriptor_dim - (view.VIEW_PRIOR_DIMS if c.point.view_prior else 0)
+            - (view.BLEND_FEATURES if c.heads.visibility_blend else 0))
 
 
 def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
@@ -175,6 +177,8 @@ class EP2PLoc(nn.Module):
             image_hw = tuple(image.shape[:2])
             centres = view.patch_centres(self.patch_grid(image_hw), self.stride)
             patch_desc = jnp.concatenate([patch_desc, view.view_prior_features(centres, image_hw)], -1)
+        if self.config.heads.visibility_blend:  # the points' blend dimensions meet zeros here
+            patch_desc = jnp.concatenate([patch_desc, jnp.zeros(patch_desc.shape[:1] + (view.BLEND_FEATURES,))], -1)
         return ImageEncoding(patch_desc, global_desc)
 
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
@@ -232,6 +236,10 @@ class EP2PLoc(nn.Module):
             prior = view.view_prior_features(uv, image_hw) * (aux["point_valid"] & (depth > 0.05))[:, None]
             strength = self.view_prior_scale if prior_factor is None else self.view_prior_scale * prior_factor
             point_desc = jnp.concatenate([point_desc, strength * prior], -1)
+        if self.config.heads.visibility_blend:  # [t, t x inside] for the visibility logit (validated: view input)
+            blend = jnp.zeros((), jnp.float32) if view_blend is None else view_blend
+            point_desc = jnp.concatenate([point_desc, view.blend_features(points, aux["point_valid"], view_pose,
+                                                                          view_K, image_hw, blend)], -1)
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
                              aux["num_dropped_points"], aux["num_dropped_voxels"], view_grid, view_uv)
 
@@ -239,6 +247,10 @@ class EP2PLoc(nn.Module):
                          view_grid: jax.Array | None = None, view_uv: jax.Array | None = None) -> jax.Array:
         if self.config.point.view_cross_layers > 0:  # otherwise view_grid / view_uv are not read
             point_desc, patch_desc = self.cross_descriptors(point_desc, patch_desc, view_grid, view_uv)
+        if self.config.heads.visibility_blend:  # the blend dimensions feed the visibility logit only
+            width = view.BLEND_FEATURES
+            return self.classifier(point_desc[:, :-width], patch_desc[:, :-width], context=image_global,
+                                   visibility_inputs=point_desc[:, -width:])
         return self.classifier(point_desc, patch_desc, context=image_global)
 
     def cross_descriptors(self, point_desc: jax.Array, patch_desc: jax.Array, view_grid: jax.Array | None,

@@ -99,7 +99,9 @@ class PatchClassifier(nn.Module):
 
     @nn.compact
     def __call__(self, points: jax.Array, patches: jax.Array, naive: bool = False,
-                 context: jax.Array | None = None) -> jax.Array:
+                 context: jax.Array | None = None, visibility_inputs: jax.Array | None = None) -> jax.Array:
+        """visibility_inputs f[M, E] (optional, with visibility_hidden): more per-point inputs of the visibility
+        logit alone (model.heads.visibility_blend)."""
         dim = patches.shape[-1]
         if self.cross_attention_heads > 0:
             attended = nn.MultiHeadDotProductAttention(num_heads=self.cross_attention_heads, name="cross_attention")(
@@ -121,6 +123,8 @@ class PatchClassifier(nn.Module):
         inputs = [points, context]
         if self.visibility_evidence:
             inputs.append(matching_evidence(jax.lax.stop_gradient(logits)))
+        if visibility_inputs is not None:
+            inputs.append(visibility_inputs)
         hidden = nn.relu(nn.Dense(self.visibility_hidden, name="visibility_hidden")(
             jnp.concatenate(inputs, axis=-1)))
         visibility = nn.Dense(1, name="visibility_out")(hidden)[..., 0]
