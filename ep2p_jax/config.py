@@ -239,6 +239,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
          "eval.reclassify_pairs", "False unless the model reads its submaps from a camera (model.point.view_features "
          "/ view_image / view_prior, with colours)")
     need(int(config.eval.reclassify_min_inliers) >= 0, "eval.reclassify_min_inliers", "an integer >= 0")
+    need(not point.view_blend_depth or (point.view_blend_input and point.view_image
+                                        and point.view_image_source == "scan"), "model.point.view_blend_depth",
+         "False unless model.point.view_blend_input and the scan-drawn view (view_image_source='scan')")
     need(not point.view_blend_input or point.view_features, "model.point.view_blend_input",
          "False unless model.point.view_features is on (the blend enters with the view features)")
     need(not point.view_blend_input or config.loss.render_pose_blend > 0, "model.point.view_blend_input",

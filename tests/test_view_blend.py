@@ -198,3 +198,88 @@ def test_visibility_blend_rides_in_the_descriptor_and_moves_only_the_visibility(
     out_b, patches_b = classify(1.0)
     np.testing.assert_allclose(patches_a, patches_b, atol=1e-5)
     assert np.abs(out_a - out_b).max() > 1e-3
+
+
+def _unoccluded_reference(points, scan, pose, K, image_hw, cell, window):
+    """Loop reference of view.unoccluded: OpenCV's projection, per-cell nearest scan depth, OpenCV's erode then
+    dilate (the opening), then the slack test."""
+    rows, cols = -(-image_hw[0] // cell), -(-image_hw[1] // cell)
+
+    def cells(p):
+        rvec = cv2.Rodrigues(pose[:3, :3].astype(np.float64))[0]
+        uv = cv2.projectPoints(p.astype(np.float64), rvec, pose[:3, 3].astype(np.float64), K.astype(np.float64),
+                               None)[0][:, 0]
+        depth = p @ pose[:3, :3].T[:, 2] + pose[2, 3]
+        col, row = np.floor((uv[:, 0] + 0.5) / cell).astype(int), np.floor((uv[:, 1] + 0.5) / cell).astype(int)
+        ok = (depth > 0.05) & (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+        return row, col, ok, depth
+
+    nearest = np.full((rows, cols), 1e9, np.float32)
+    row, col, ok, depth = cells(scan)
+    for r, c, d in zip(row[ok], col[ok], depth[ok]):
+        nearest[r, c] = min(nearest[r, c], d)
+    kernel = np.ones((window, window), np.uint8)
+    opened = cv2.dilate(cv2.erode(nearest, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=1e9), kernel,
+                        borderType=cv2.BORDER_CONSTANT, borderValue=-1e9)
+    opened = np.where(opened >= 1e9, np.inf, opened)
+    row, col, ok, depth = cells(points)
+    out = np.zeros(len(points), bool)
+    for i in np.flatnonzero(ok):
+        out[i] = depth[i] <= opened[row[i], col[i]] * (1 + view.OCCLUSION_SLACK) + view.OCCLUSION_MARGIN_M
+    return out
+
+
+def test_unoccluded_is_the_loop_reference_and_hides_points_behind_a_wall():
+    """Points on a far wall (z = 6 m) behind a dense near wall (z = 3 m, covering the image's centre) are hidden
+    there and visible around it; near-wall points are visible; the result matches the loop reference."""
+    grid = np.arange(-1.0, 1.0, 0.01)
+    near = np.c_[np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2) + 0.003, np.full(grid.size ** 2, 3.0)]
+    far_xy = np.random.default_rng(0).uniform(-5, 5, (3000, 2))
+    far = np.c_[far_xy, np.full(len(far_xy), 6.0)]
+    scan = np.concatenate([near, far, far + [0.01, 0.02, 0.0]]).astype(np.float32)
+    points = np.concatenate([far[::3], near[::50]]).astype(np.float32)
+    pose = np.eye(4, dtype=np.float32)
+    K = np.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]], np.float32)
+    got = np.asarray(jax.jit(lambda p, s: view.unoccluded(p, jnp.ones(len(p), bool), s, jnp.ones(len(s), bool),
+                                                          pose, K, (64, 64), 2))(points, scan))
+    expected = _unoccluded_reference(points, scan, pose, K, (64, 64), 2, view.SCAN_DEPTH_WINDOW)
+    np.testing.assert_array_equal(got, expected)
+    far_part = points[:len(far[::3])]
+    u = far_part[:, 0] / 6.0 * 30 + 31.5
+    v = far_part[:, 1] / 6.0 * 30 + 31.5
+    behind = (np.abs(far_part[:, 0]) < 1.6) & (np.abs(far_part[:, 1]) < 1.6)  # inside the near wall's image
+    around = (np.abs(far_part[:, 0]) > 2.4) | (np.abs(far_part[:, 1]) > 2.4)
+    in_image = (u >= 1) & (u < 62) & (v >= 1) & (v < 62)
+    assert behind.sum() > 20 and (in_image & around).sum() > 20
+    assert not got[:len(far_part)][behind].any()
+    assert got[:len(far_part)][in_image & around].all()
+    assert got[len(far_part):].all()
+
+
+def test_view_blend_depth_reads_the_scan_and_needs_the_scan_drawn_view(monkeypatch):
+    plain = _tiny(view_blend_input=True, view_features=True, view_blend_depth=True)  # no scan-drawn view
+    with pytest.raises(ValueError, match="model.point.view_blend_depth"):
+        config_lib.validate(plain)
+    config = _tiny(view_blend_input=True, view_features=True, view_blend_depth=True, view_image=True,
+                   view_image_source="scan", view_render_cell=2)
+    config.model.heads.visibility_hidden = 16
+    config.model.heads.visibility_blend = True
+    config_lib.validate(config)
+    model = EP2PLoc(config.model)
+    calls = []
+    real = view.unoccluded
+
+    def spy(points, valid, scan_points, *args, **kwargs):
+        calls.append(scan_points.shape)
+        return real(points, valid, scan_points, *args, **kwargs)
+
+    monkeypatch.setattr(view, "unoccluded", spy)
+    budget = model.config.point_budget
+    params = jax.eval_shape(model.init, jax.random.PRNGKey(0), *model.dummy_inputs())
+    K = jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
+    encoding = jax.eval_shape(lambda p: model.apply(
+        p, jnp.zeros((budget, 3)), jnp.ones((budget,), bool), jnp.zeros((budget, 3)), jnp.eye(4), K, None,
+        jnp.zeros((77, 3)), jnp.ones((77,), bool), jnp.zeros((77, 3)), view_blend=jnp.float32(1.0),
+        method=EP2PLoc.encode_points), params)
+    assert (77, 3) in calls  # the item's scan, not the kept points
+    assert encoding.point_desc.shape == (budget, config.model.descriptor_dim)

@@ -59,6 +59,9 @@ def full() -> ml_collections.ConfigDict:
     # reclassification from a pose estimate: 1), and whether each point projects inside that view, times t
     # (models.view.blend_features): at t = 1 "inside the view" is nearly "in the image"
     c.point.view_blend_input = False
+    # ours, with view_blend_input and view_image_source "scan": also t x (the point is not hidden behind the scan's
+    # surfaces from the view camera: models.view.unoccluded); at t = 1 that is nearly "in the query image"
+    c.point.view_blend_depth = False
     # ours: the distance between each point's projection in that view and each query patch as a prior
     # in the patch logits (models.view.view_prior_features: a cosine kernel through the descriptors'
     # last VIEW_PRIOR_DIMS dimensions, width learned); needs nothing but the view's camera

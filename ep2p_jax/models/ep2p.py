@@ -95,7 +95,12 @@ def content_dim(c: ml_collections.ConfigDict) -> int:
     """Descriptor dimensions the encoders write: all of descriptor_dim, less the view prior's and the
     visibility blend's (model.heads.visibility_blend)."""
     return (c.descriptor_dim - (view.VIEW_PRIOR_DIMS if c.point.view_prior else 0)
-            - (view.BLEND_FEATURES if c.heads.visibility_blend else 0))
+            - (blend_width(c) if c.heads.visibility_blend else 0))
+
+
+def blend_width(c: ml_collections.ConfigDict) -> int:
+    """Width of the blend features (model.point.view_blend_input; one more with view_blend_depth)."""
+    return view.BLEND_FEATURES + (1 if c.point.view_blend_depth else 0)
 
 
 def build_image_encoder(c: ml_collections.ConfigDict) -> swin.SwinEncoder:
@@ -114,7 +119,7 @@ def build_point_encoder(c: ml_collections.ConfigDict) -> point_transformer.FastP
         enc_dim=p.enc_dim, num_heads=p.num_heads, first_kernel_size=p.first_kernel_size,
         out_dim=content_dim(c), voxel_budgets=tuple(p.voxel_budgets),
         coordinate_scale=p.coordinate_scale, colour_features=p.colour_features,
-        view_features=(VIEW_FEATURES + (view.BLEND_FEATURES if p.view_blend_input else 0)) if p.view_features else 0)
+        view_features=(VIEW_FEATURES + (blend_width(c) if p.view_blend_input else 0)) if p.view_features else 0)
 
 
 VIEW_FEATURES = view.VIEW_FEATURES  # re-exported: the encoder input width
@@ -178,7 +183,8 @@ class EP2PLoc(nn.Module):
             centres = view.patch_centres(self.patch_grid(image_hw), self.stride)
             patch_desc = jnp.concatenate([patch_desc, view.view_prior_features(centres, image_hw)], -1)
         if self.config.heads.visibility_blend:  # the points' blend dimensions meet zeros here
-            patch_desc = jnp.concatenate([patch_desc, jnp.zeros(patch_desc.shape[:1] + (view.BLEND_FEATURES,))], -1)
+            patch_desc = jnp.concatenate([patch_desc, jnp.zeros(patch_desc.shape[:1] + (blend_width(self.config),))],
+                                         -1)
         return ImageEncoding(patch_desc, global_desc)
 
     def encode_points(self, points: jax.Array, valid: jax.Array, colours: jax.Array | None = None,
@@ -203,10 +209,13 @@ class EP2PLoc(nn.Module):
                              "(N >= 1), scan_valid bool[N] and scan_colours f32[N, 3] (data.scan_views; training: "
                              "batching.with_scans)")
         features = view_features(points, valid, view_pose, view_K, image_hw) if point_config.view_features else None
+        blend = jnp.zeros((), jnp.float32) if view_blend is None else view_blend
+        # model.point.view_blend_depth: which points the scan leaves unhidden from the view camera
+        visible = (view.unoccluded(points, valid, scan_points, scan_valid, view_pose, view_K, image_hw,
+                                   int(point_config.view_render_cell)) if point_config.view_blend_depth else None)
         if point_config.view_features and point_config.view_blend_input:
-            blend = jnp.zeros((), jnp.float32) if view_blend is None else view_blend
             features = jnp.concatenate([features, view.blend_features(points, valid, view_pose, view_K, image_hw,
-                                                                      blend)], -1)
+                                                                      blend, visible)], -1)
         point_desc, aux = self.point_encoder(points, valid, colours if point_config.colour_features else None,
                                              features)
         if point_config.view_image:
@@ -237,9 +246,8 @@ class EP2PLoc(nn.Module):
             strength = self.view_prior_scale if prior_factor is None else self.view_prior_scale * prior_factor
             point_desc = jnp.concatenate([point_desc, strength * prior], -1)
         if self.config.heads.visibility_blend:  # [t, t x inside] for the visibility logit (validated: view input)
-            blend = jnp.zeros((), jnp.float32) if view_blend is None else view_blend
             point_desc = jnp.concatenate([point_desc, view.blend_features(points, aux["point_valid"], view_pose,
-                                                                          view_K, image_hw, blend)], -1)
+                                                                          view_K, image_hw, blend, visible)], -1)
         return PointEncoding(point_desc, global_desc, aux["point_valid"], aux["num_voxels"],
                              aux["num_dropped_points"], aux["num_dropped_voxels"], view_grid, view_uv)
 
@@ -248,7 +256,7 @@ class EP2PLoc(nn.Module):
         if self.config.point.view_cross_layers > 0:  # otherwise view_grid / view_uv are not read
             point_desc, patch_desc = self.cross_descriptors(point_desc, patch_desc, view_grid, view_uv)
         if self.config.heads.visibility_blend:  # the blend dimensions feed the visibility logit only
-            width = view.BLEND_FEATURES
+            width = blend_width(self.config)
             return self.classifier(point_desc[:, :-width], patch_desc[:, :-width], context=image_global,
                                    visibility_inputs=point_desc[:, -width:])
         return self.classifier(point_desc, patch_desc, context=image_global)

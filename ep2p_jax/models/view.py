@@ -33,22 +33,24 @@ def view_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: ja
     return jnp.concatenate([scaled, d, heads.positional_encoding(scaled, VIEW_FREQS)], -1) * valid[:, None]
 
 
-BLEND_FEATURES = 2  # `blend_features`' width (model.point.view_blend_input)
+BLEND_FEATURES = 2  # `blend_features`' width (model.point.view_blend_input; + 1 with view_blend_depth)
 
 
 def blend_features(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array,
-                   image_hw: tuple[int, int], blend: jax.Array) -> jax.Array:
+                   image_hw: tuple[int, int], blend: jax.Array, visible: jax.Array | None = None) -> jax.Array:
     """[t, t x inside] per point: f32[M, BLEND_FEATURES] (0 where not valid), t = blend f32[] the fraction of
     the way the view camera pose_cw was moved from the submap's own toward the query's pose (0: the database
     camera; 1: the query's pose, or an estimate of it), inside = the point lies in front of that camera
     (depth > 5 cm) and projects inside its image (pixel centres at integers). Arguments as `view_features`.
-    At t = 1 a point inside the view is in the query image unless something hides it."""
+    At t = 1 a point inside the view is in the query image unless something hides it. visible bool[M]
+    (model.point.view_blend_depth: `unoccluded` against the area's scan) adds t x visible."""
     h, w = image_hw
     uv, depth = geometry.project(points, pose_cw, K)
     inside = ((depth > 0.05) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5)
               & (uv[:, 1] < h - 0.5)).astype(jnp.float32)
     t = jnp.broadcast_to(jnp.asarray(blend, jnp.float32), inside.shape)
-    return jnp.stack([t, t * inside], -1) * valid[:, None]
+    columns = [t, t * inside] + ([] if visible is None else [t * visible.astype(jnp.float32)])
+    return jnp.stack(columns, -1) * valid[:, None]
 
 
 def view_prior_features(uv: jax.Array, image_hw: tuple[int, int]) -> jax.Array:
@@ -83,10 +85,7 @@ def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw
     """
     h, w = image_hw
     rows, cols = -(-h // cell), -(-w // cell)
-    uv, depth = geometry.project(points, pose_cw, K)
-    index = jnp.floor((uv + 0.5) / cell).astype(jnp.int32)
-    ok = valid & (depth > 0.05) & (index[:, 0] >= 0) & (index[:, 0] < cols) & (index[:, 1] >= 0) & (index[:, 1] < rows)
-    flat = jnp.where(ok, index[:, 1] * cols + index[:, 0], rows * cols)  # rows * cols = a dump slot
+    flat, ok, depth = _cells(points, valid, pose_cw, K, image_hw, cell)
     nearest = jnp.full((rows * cols + 1,), jnp.inf).at[flat].min(jnp.where(ok, depth, jnp.inf))
     if depth_window > 0:
         opened = _open_depth(nearest[:-1].reshape(rows, cols), depth_window).reshape(-1)
@@ -109,6 +108,37 @@ def render_view(points: jax.Array, valid: jax.Array, colours: jax.Array, pose_cw
 DEPTH_SLACK = 0.03  # render_view's depth test (depth_window > 0): depth <= opened x (1 + slack) + margin
 DEPTH_MARGIN_M = 0.02
 SCAN_DEPTH_WINDOW = 3  # the depth test's opening for a scan (model.point.view_image_source = "scan"), in cells
+
+
+def _cells(points: jax.Array, valid: jax.Array, pose_cw: jax.Array, K: jax.Array, image_hw: tuple[int, int],
+           cell: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Each point's cell of a 1 / cell grid over the image: (flat index i32[M] (rows x cols where not `ok`),
+    ok bool[M] (valid, depth > 5 cm, inside), depth f32[M])."""
+    h, w = image_hw
+    rows, cols = -(-h // cell), -(-w // cell)
+    uv, depth = geometry.project(points, pose_cw, K)
+    index = jnp.floor((uv + 0.5) / cell).astype(jnp.int32)
+    ok = valid & (depth > 0.05) & (index[:, 0] >= 0) & (index[:, 0] < cols) & (index[:, 1] >= 0) & (index[:, 1] < rows)
+    return jnp.where(ok, index[:, 1] * cols + index[:, 0], rows * cols), ok, depth
+
+
+OCCLUSION_SLACK = 0.03  # `unoccluded`: in front of the scan's opened depth x (1 + slack) + margin
+OCCLUSION_MARGIN_M = 0.05
+
+
+def unoccluded(points: jax.Array, valid: jax.Array, scan_points: jax.Array, scan_valid: jax.Array,
+               pose_cw: jax.Array, K: jax.Array, image_hw: tuple[int, int], cell: int,
+               window: int = SCAN_DEPTH_WINDOW) -> jax.Array:
+    """bool[M]: the point projects inside the image (depth > 5 cm) and no surface of the scan lies in front
+    of it there: its depth is within OCCLUSION_SLACK / OCCLUSION_MARGIN_M of the scan's nearest depth in its
+    cell, the cells' depth map opened over window x window cells as `render_view`'s depth test (a cell the scan
+    leaves empty hides nothing). points f32[M, 3] and scan_points f32[N, 3] in one frame."""
+    rows, cols = -(-image_hw[0] // cell), -(-image_hw[1] // cell)
+    scan_flat, scan_ok, scan_depth = _cells(scan_points, scan_valid, pose_cw, K, image_hw, cell)
+    nearest = jnp.full((rows * cols + 1,), jnp.inf).at[scan_flat].min(jnp.where(scan_ok, scan_depth, jnp.inf))
+    opened = jnp.append(_open_depth(nearest[:-1].reshape(rows, cols), window).reshape(-1), jnp.inf)
+    flat, ok, depth = _cells(points, valid, pose_cw, K, image_hw, cell)
+    return ok & (depth <= opened[flat] * (1.0 + OCCLUSION_SLACK) + OCCLUSION_MARGIN_M)
 
 
 def _open_depth(depth: jax.Array, window: int) -> jax.Array:
