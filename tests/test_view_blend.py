@@ -108,9 +108,9 @@ def test_the_training_loss_passes_each_items_drawn_blend(blend_model, monkeypatc
     seen = []
     real = view.blend_features
 
-    def spy(points, valid, pose_cw, K, image_hw, blend):
+    def spy(points, valid, pose_cw, K, image_hw, blend, visible=None):
         seen.append(blend)
-        return real(points, valid, pose_cw, K, image_hw, blend)
+        return real(points, valid, pose_cw, K, image_hw, blend, visible)
 
     monkeypatch.setattr(view, "blend_features", spy)
     drawn = []
