@@ -270,11 +270,8 @@ def _scan_view(config: ml_collections.ConfigDict, scans: dict | None, area: str,
     camera's frustum (`scan_views.view_points`); zero-size fields for other models."""
     if scans is None:
         return scan_views.empty()
-    scan = scans.get(area)
-    rows = None if scan is None else scan_views.frustum_rows(scan.points, entry.pose_cw, entry.K,
-                                                             batching.image_size(entry.image_path))
-    return scan_views.view_points(scan, rows, raw, raw_colours, int(config.model.point.view_scan_points), index,
-                                  centre)
+    return scan_views.camera_view(scans.get(area), entry.pose_cw, entry.K, batching.image_size(entry.image_path), raw,
+                                  raw_colours, int(config.model.point.view_scan_points), index, centre)
 
 
 # ---------------------------------------------------------------------------- files

@@ -73,15 +73,14 @@ class PairReencoder:
         if self.scans is None:
             return scan_views.empty()
         scan = self.scans.get(self.db.areas[best])
-        rows, raw, raw_colours = None, None, None
+        raw, raw_colours = None, None
         if scan is None:  # the submap's own points, as the database drew them
             raw = benchmark.load_submap(self.db.pointcloud_paths[best])
             raw_colours = benchmark.load_submap_colours(self.db.pointcloud_paths[best], len(raw))
-        else:
-            rows = scan_views.frustum_rows(scan.points, pose_cw, K, self.image_hw)
         # the draw's seed is the submap's index in its area's split, as when the database drew its own view
         seed = best - self.db.areas.index(self.db.areas[best])
-        return scan_views.view_points(scan, rows, raw, raw_colours, self.count, seed, self.db.centroid[best])
+        return scan_views.camera_view(scan, pose_cw, K, self.image_hw, raw, raw_colours, self.count, seed,
+                                      self.db.centroid[best])
 
     def __call__(self, best: int, pose_cw: np.ndarray, K: np.ndarray):
         db = self.db

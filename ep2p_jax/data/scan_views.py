@@ -81,6 +81,15 @@ def view_points(scan: AreaScan | None, rows: np.ndarray | None, submap_points: n
     return scan_view(scan, rows, count, seed, origin)
 
 
+def camera_view(scan: AreaScan | None, pose_cw: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
+                submap_points: np.ndarray | None, submap_colours: np.ndarray | None, count: int, seed: int,
+                origin: np.ndarray) -> ScanView:
+    """`view_points` for one camera (T_cw `pose_cw`, K at `image_hw`): the scan in its frustum, or without a scan
+    the submap's own points (then required). The database's views and the reclassification from an estimate."""
+    rows = None if scan is None else frustum_rows(scan.points, pose_cw, K, image_hw)
+    return view_points(scan, rows, submap_points, submap_colours, count, seed, origin)
+
+
 def submap_view(points: np.ndarray, colours: np.ndarray | None, count: int, seed: int,
                 origin: np.ndarray) -> ScanView:
     """The fallback of an area without a scan: the submap's own points f[N, 3] (world) and colours u8[N, 3]
