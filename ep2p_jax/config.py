@@ -155,6 +155,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(-1.0 <= loss.render_pose_blend_least <= loss.render_pose_blend
          and (loss.render_pose_blend_least == 0 or loss.render_pose_blend > 0), "loss.render_pose_blend_least",
          "in [-1, loss.render_pose_blend], and 0 while loss.render_pose_blend is 0 (no blend to widen)")
+    need(0.0 <= loss.render_pose_blend_top_share <= 1.0
+         and (loss.render_pose_blend_top_share == 0 or loss.render_pose_blend > 0),
+         "loss.render_pose_blend_top_share", "in [0, 1], and 0 while loss.render_pose_blend is 0 (no blend)")
     need(loss.render_pose_jitter_m >= 0, "loss.render_pose_jitter_m", ">= 0 metres")
     need(0 <= loss.render_pose_jitter_deg <= 180, "loss.render_pose_jitter_deg", "degrees in [0, 180]")
     need(0 <= loss.view_prior_dropout < 1, "loss.view_prior_dropout", "a probability in [0, 1)")
@@ -370,6 +373,10 @@ def base_config(model_name: str) -> ml_collections.ConfigDict:
     # cameras lie beyond the submap's own, away from the truth (farther than any database camera is), so
     # that the classification from a far camera is a trained case rather than the edge of one
     config.loss.render_pose_blend_least = 0.0
+    # with render_pose_blend > 0: this share of the items gets t = render_pose_blend exactly (a separate draw;
+    # with render_pose_blend 1 their camera is the query's own, as a right pose estimate's reclassification
+    # sees it: eval.reclassify_pairs), the others the uniform draw; 0 = off
+    config.loss.render_pose_blend_top_share = 0.0
     # with render_pose_blend > 0: that camera then moved by up to this many metres and turned by up to
     # this many degrees in random directions (losses.jitter_pose), as a pose estimate's error is
     config.loss.render_pose_jitter_m = 0.0

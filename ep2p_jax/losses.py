@@ -337,6 +337,7 @@ def kl_normaliser(ema: jax.Array, step: jax.Array, batch_cost: jax.Array, moment
 RENDER_BLEND_STREAM = 0x5EED  # fold_in tag: the blend's draw never reuses an item's other random numbers
 RENDER_JITTER_STREAM = 0x5EEE  # and the jitter's (loss.render_pose_jitter_*) neither
 VIEW_PRIOR_DROP_STREAM = 0x5EEF  # nor the view prior's dropout (loss.view_prior_dropout)
+RENDER_TOP_STREAM = 0x5EF0  # nor the choice of the items put at the blend's top (loss.render_pose_blend_top_share)
 
 
 def view_prior_factors(item_rngs: jax.Array, dropout: float) -> jax.Array:
@@ -347,23 +348,33 @@ def view_prior_factors(item_rngs: jax.Array, dropout: float) -> jax.Array:
     return (draw >= dropout).astype(jnp.float32)
 
 
-def view_blend_fraction(rng: jax.Array, *, most: float, least: float = 0.0, dtype=jnp.float32) -> jax.Array:
-    """The t ~ U(least, most) of `blended_view_pose` for the same key (model.point.view_blend_input reads it)."""
+def view_blend_fraction(rng: jax.Array, *, most: float, least: float = 0.0, top_share: float = 0.0,
+                        dtype=jnp.float32) -> jax.Array:
+    """The t ~ U(least, most) of `blended_view_pose` for the same key (model.point.view_blend_input reads it);
+    with top_share > 0 (loss.render_pose_blend_top_share), t = most exactly for that share of the keys (a
+    separate draw), the camera of a right pose estimate, as the reclassification from one sees it."""
     u = jax.random.uniform(jax.random.fold_in(rng, RENDER_BLEND_STREAM), (), dtype)
     # least 0 traces the program the plain blend always had (an extra add could change XLA's fusion and the
     # last bits of the main job's training)
-    return most * u if least == 0 else least + (most - least) * u
+    t = most * u if least == 0 else least + (most - least) * u
+    if top_share <= 0:
+        return t
+    top = jax.random.uniform(jax.random.fold_in(rng, RENDER_TOP_STREAM), (), dtype) < top_share
+    return jnp.where(top, jnp.asarray(most, dtype), t)
 
 
 def blended_view_pose(view_pose: jax.Array, pose_gt: jax.Array, rng: jax.Array, *, most: float,
-                      jitter_m: float = 0.0, jitter_deg: float = 0.0, least: float = 0.0) -> jax.Array:
+                      jitter_m: float = 0.0, jitter_deg: float = 0.0, least: float = 0.0,
+                      top_share: float = 0.0) -> jax.Array:
     """The camera the point encoder renders and projects from (loss.render_pose_blend): the submap's
     own camera moved a fraction t ~ U(least, most) of the way to the query's true one (geometry.blend_poses;
-    least < 0, loss.render_pose_blend_least: sometimes beyond the own camera, away from the truth), then
+    least < 0, loss.render_pose_blend_least: sometimes beyond the own camera, away from the truth; a share
+    top_share of the keys at t = most, loss.render_pose_blend_top_share), then
     (loss.render_pose_jitter_m / _deg) its centre moved by up to jitter_m and its orientation turned by up
     to jitter_deg, uniform magnitudes in random directions. At test time the same encoder is given the
     current pose estimate (pose refinement), whose error has any direction."""
     pose = geometry.blend_poses(view_pose, pose_gt, view_blend_fraction(rng, most=most, least=least,
+                                                                        top_share=top_share,
                                                                         dtype=view_pose.dtype))
     if jitter_m <= 0 and jitter_deg <= 0:
         return pose
@@ -422,12 +433,14 @@ def total_loss(params, model, images, K, area, positives, item_rngs, config, axi
         view_pose = jax.vmap(functools.partial(
             blended_view_pose, most=float(config.loss.render_pose_blend),
             jitter_m=float(config.loss.render_pose_jitter_m), jitter_deg=float(config.loss.render_pose_jitter_deg),
-            least=float(config.loss.render_pose_blend_least)))(
+            least=float(config.loss.render_pose_blend_least),
+            top_share=float(config.loss.render_pose_blend_top_share)))(
             positives.view_pose, positives.pose_gt, item_rngs)
     blend = None  # model.point.view_blend_input: each item's t (the database camera's 0 without a blend)
     if blend_input:
         blend = jax.vmap(functools.partial(view_blend_fraction, most=float(config.loss.render_pose_blend),
-                                           least=float(config.loss.render_pose_blend_least)))(item_rngs)
+                                           least=float(config.loss.render_pose_blend_least),
+                                           top_share=float(config.loss.render_pose_blend_top_share)))(item_rngs)
     # None (no dropout) leaves the encoder's program as it was without the key
     prior_factor = view_prior_factors(item_rngs, float(config.loss.view_prior_dropout)) \
         if config.loss.view_prior_dropout > 0 else None

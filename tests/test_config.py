@@ -73,6 +73,7 @@ def test_missing_config_file_is_a_clear_error(tmp_path):
     ("loss.view_prior_dropout=0.3", "loss.view_prior_dropout"),  # the tiny model has no view prior
     ("loss.patch_targets=gaussian", "loss.patch_targets"),
     ("loss.render_pose_blend_least=-0.5", "loss.render_pose_blend_least"),  # the tiny config has no blend
+    ("loss.render_pose_blend_top_share=0.3", "loss.render_pose_blend_top_share"),  # the same
     ("eval.search_outlier_mass=0.0", "eval.search_outlier_mass"),
     ("eval.consistency_prior_scale=0.0", "eval.consistency_prior_scale"),  # the tiny model has no view prior
     ("eval.refine_extrapolate=0.0", "eval.refine_extrapolate"), ("eval.search_refine_top=0", "eval.search_refine_top"), ("eval.search_min_spread_px=-1.0", "eval.search_min_spread_px"),

@@ -362,6 +362,31 @@ def test_render_pose_blend_least_draws_cameras_beyond_the_own_one_on_the_same_li
     np.testing.assert_allclose(zero_fractions, 0.6 * plain_fractions, atol=1e-9)
 
 
+def test_render_pose_blend_top_share_puts_that_share_of_items_at_the_truth_and_keeps_the_rest_uniform():
+    """loss.render_pose_blend_top_share: P(t = most) = the share (binomial bound over 4,000 keys), the
+    other keys keep the plain draw's t exactly (the same key, U(0, most)), the blended camera of a top key
+    is the true one (most 1), and the encoder's t (view_blend_fraction) is the pose blend's own."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+    draw = lambda **options: np.asarray(jax.jit(jax.vmap(  # noqa: E731
+        lambda k: losses.view_blend_fraction(k, most=1.0, **options)))(keys))
+    plain, top = draw(), draw(top_share=0.3)
+    at_top = top == 1.0
+    assert abs(at_top.mean() - 0.3) < 4 * np.sqrt(0.3 * 0.7 / 4000)
+    np.testing.assert_array_equal(top[~at_top], plain[~at_top])
+    assert abs(plain[~at_top].mean() - 0.5) < 0.02  # the others still U(0, 1): the share is drawn apart
+    own, truth = _own_and_true_camera(5)
+    poses = _blended(own, truth, 4000, key=3, most=1.0, top_share=0.3)
+    with jax.enable_x64(True):  # the poses' own (float64) draws
+        top = np.asarray(jax.jit(jax.vmap(lambda k: losses.view_blend_fraction(
+            k, most=1.0, top_share=0.3, dtype=jnp.float64)))(jax.random.split(jax.random.PRNGKey(3), 4000)))
+    at_top = top == 1.0
+    assert abs(at_top.mean() - 0.3) < 4 * np.sqrt(0.3 * 0.7 / 4000)
+    np.testing.assert_allclose(poses[at_top], np.broadcast_to(truth, (int(at_top.sum()), 4, 4)), atol=1e-9)
+    centre = lambda p: (-np.swapaxes(p[:, :3, :3], 1, 2) @ p[:, :3, 3:4])[..., 0]  # noqa: E731
+    start, segment = centre(own[None])[0], centre(truth[None])[0] - centre(own[None])[0]
+    np.testing.assert_allclose((centre(poses) - start) @ segment / (segment @ segment), top, atol=1e-6)
+
+
 def test_view_prior_dropout_drops_each_item_with_its_probability_from_its_own_key():
     """losses.view_prior_factors: 0 / 1 per item, P(0) = the dropout (binomial bound over 4,000 keys), the
     same key giving the same draw whatever the batch around it, and dropout 0 keeping every prior."""
