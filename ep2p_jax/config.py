@@ -245,6 +245,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(not point.view_blend_depth or (point.view_blend_input and point.view_image
                                         and point.view_image_source == "scan"), "model.point.view_blend_depth",
          "False unless model.point.view_blend_input and the scan-drawn view (view_image_source='scan')")
+    need(point.view_prior_blend_gain == 0 or (point.view_prior_blend_gain > 0 and point.view_prior
+                                               and point.view_blend_input), "model.point.view_prior_blend_gain",
+         "0 (off) or > 0 with model.point.view_prior and view_blend_input (the gain is raised to the blend t)")
     need(not point.view_blend_input or point.view_features, "model.point.view_blend_input",
          "False unless model.point.view_features is on (the blend enters with the view features)")
     need(not point.view_blend_input or config.loss.render_pose_blend > 0, "model.point.view_blend_input",

@@ -102,6 +102,42 @@ def test_the_encoder_reads_the_blend_and_none_is_the_database_cameras_zero(blend
     assert np.abs(one - zero).max() > 1e-3
 
 
+def test_view_prior_blend_gain_sharpens_the_prior_by_gain_to_the_t_and_is_validated():
+    """model.point.view_prior_blend_gain g: the descriptor's view-prior dimensions at blend t are g ** t times
+    those at t = 0 (which are the prior without the gain: view_prior_features of OpenCV's projection times the
+    learned strength), the gain a parameter from g; 0 adds no parameter; validated against its needs."""
+    config = _tiny(view_blend_input=True, view_features=True, view_prior=True, view_prior_blend_gain=5.0)
+    config_lib.validate(config)
+    model = EP2PLoc(config.model)
+    params = model.init_params(jax.random.PRNGKey(2))
+    np.testing.assert_allclose(float(params["params"]["view_prior_log_gain"]), np.log(5.0), rtol=1e-6)
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-2, 2, (model.config.point_budget, 3)).astype(np.float32)
+    K = np.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
+    pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 4.0]))
+
+    def prior_dims(blend):
+        return np.asarray(model.apply(params, jnp.asarray(points), jnp.ones(len(points), bool), None, pose,
+                                      jnp.asarray(K, jnp.float32), view_blend=jnp.float32(blend),
+                                      method=EP2PLoc.encode_points).point_desc)[:, -view.VIEW_PRIOR_DIMS:]
+
+    zero, half, one = prior_dims(0.0), prior_dims(0.5), prior_dims(1.0)
+    uv, _ = cv2.projectPoints(points.astype(np.float64), np.zeros(3), np.array([0.0, 0.0, 4.0]), K, None)
+    expected = float(params["params"]["view_prior_scale"]) * np.asarray(
+        view.view_prior_features(jnp.asarray(uv[:, 0], jnp.float32), tuple(config.model.image_hw)))
+    np.testing.assert_allclose(zero, expected, atol=2e-4)
+    np.testing.assert_allclose(one, 5.0 * zero, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(half, np.sqrt(5.0) * zero, rtol=1e-5, atol=1e-6)
+    plain = _tiny(view_blend_input=True, view_features=True, view_prior=True)
+    assert "view_prior_log_gain" not in EP2PLoc(plain.model).init_params(jax.random.PRNGKey(2))["params"]
+    for point in ({"view_prior": True, "view_prior_blend_gain": 5.0},  # no blend input
+                  {"view_blend_input": True, "view_features": True, "view_prior_blend_gain": 5.0},  # no prior
+                  {"view_blend_input": True, "view_features": True, "view_prior": True,
+                   "view_prior_blend_gain": -1.0}):
+        with pytest.raises(ValueError, match="model.point.view_prior_blend_gain"):
+            config_lib.validate(_tiny(**point))
+
+
 def test_the_training_loss_passes_each_items_drawn_blend(blend_model, monkeypatch):
     """total_loss gives the encoder the t of `view_blend_fraction` (traced: jax.eval_shape, no compile)."""
     config, model, params = blend_model

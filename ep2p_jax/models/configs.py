@@ -66,6 +66,10 @@ def full() -> ml_collections.ConfigDict:
     # in the patch logits (models.view.view_prior_features: a cosine kernel through the descriptors'
     # last VIEW_PRIOR_DIMS dimensions, width learned); needs nothing but the view's camera
     c.point.view_prior = False
+    # ours, with view_prior and view_blend_input; 0 = off: the prior's strength times gain ** t (gain learned in
+    # log space from this value): sharp where the view camera is the query's (t = 1, a right pose estimate's
+    # reclassification), as broad as before at the database camera (t = 0)
+    c.point.view_prior_blend_gain = 0.0
     # ours, 0 = off (needs view_image): rounds of self / cross attention between the query's patches and
     # the rendered view's (heads.ViewCrossAttention, after LoFTR) before matching; the view's update is
     # read at each point's projection there and added to its descriptor (query-dependent, so the

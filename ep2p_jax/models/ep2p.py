@@ -163,6 +163,9 @@ class EP2PLoc(nn.Module):
             self.view_image_scale = self.param("view_image_scale", nn.initializers.ones, ())
         if c.point.view_prior:  # strength of the view prior (a Gaussian of width ~26 px at 128 px)
             self.view_prior_scale = self.param("view_prior_scale", nn.initializers.ones, ())
+            if c.point.view_prior_blend_gain > 0:  # the strength at t = 1 over that at t = 0, in log space
+                self.view_prior_log_gain = self.param(
+                    "view_prior_log_gain", nn.initializers.constant(jnp.log(c.point.view_prior_blend_gain)), ())
         if c.point.view_cross_layers > 0:
             self.view_cross = heads.ViewCrossAttention(c.point.view_cross_layers, c.point.view_cross_heads)
 
@@ -244,6 +247,8 @@ class EP2PLoc(nn.Module):
             uv, depth = geometry.project(points, view_pose, view_K)
             prior = view.view_prior_features(uv, image_hw) * (aux["point_valid"] & (depth > 0.05))[:, None]
             strength = self.view_prior_scale if prior_factor is None else self.view_prior_scale * prior_factor
+            if point_config.view_prior_blend_gain > 0:
+                strength = strength * jnp.exp(blend * self.view_prior_log_gain)
             point_desc = jnp.concatenate([point_desc, strength * prior], -1)
         if self.config.heads.visibility_blend:  # [t, t x inside] for the visibility logit (validated: view input)
             point_desc = jnp.concatenate([point_desc, view.blend_features(points, aux["point_valid"], view_pose,
