@@ -121,12 +121,21 @@ def markdown(variants: dict) -> str:
                                              "pair_patch_accuracy_in_image", "patch_chance_in_image")]
             lines.append(f"| {_label(variant)}, {run['pair_queries']} queries each with its best-covering submap | "
                          + " | ".join("-" if value is None else f"{value:.1f}" for value in pair) + " | - |")
+        if run.get("pair_reclassified_queries"):  # eval.reclassify_pairs: the same pairs from the localized pose
+            pair = [run.get(key) for key in ("pair_reclassified_patch_accuracy",
+                                             "pair_reclassified_patch_accuracy_always_not_in_image",
+                                             "pair_reclassified_patch_accuracy_in_image", "patch_chance_in_image")]
+            lines.append(f"| {_label(variant)}, the same pairs classified again from the localized pose | "
+                         + " | ".join("-" if value is None else f"{value:.1f}" for value in pair) + " | - |")
     name, patch, pixel = PAPER_ACCURACY
     lines += [f"| {name} | {patch} | - | - | - | {pixel} |", ""]
     if any(run.get("pair_queries") for _, run in variants.values()):
         lines += ["Rows \"each with its best-covering submap\": the classifier on held-out pairs as in training "
                   "(the database submap covering most of the query's view, no retrieval); the other rows count "
-                  "the points of the retrieved submaps, most of them other places.", ""]
+                  "the points of the retrieved submaps, most of them other places."
+                  + (" \"Classified again from the localized pose\": each pair's submap encoded once more with the "
+                     "query's estimate as its view camera (eval.reclassify_pairs)."
+                     if any(run.get("pair_reclassified_queries") for _, run in variants.values()) else ""), ""]
     if "main" in variants and variants["main"][0]["global_recall_at_k"].get("1") is not None:
         recall = variants["main"][0]["global_recall_at_k"]
         ks = ("1", "2", "4", "8", "16", "25")

@@ -8,8 +8,13 @@ localizes the unseen area's queries and prints the results table (`eval.after_tr
 Against experiments/synthetic.py (the paper's geometry-only input) this model reads what the map
 also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
 - the points' colours (`model.point.colour_features`) and where each point lies in its submap's
-  database view (`view_features`), the submap rendered into that view through the image encoder
-  (`view_image`) and a prior from its place there (`view_prior`);
+  database view (`view_features`), the area's scan rendered into that view through the image encoder
+  (`view_image`, `view_image_source="scan"`) and a prior from its place there (`view_prior`);
+- how far the view camera was moved toward the query (`view_blend_input`) and which points the scan leaves
+  unhidden from it (`view_blend_depth`), read by the visibility logit (`heads.visibility_blend`), with the
+  prior sharper near the query's camera (`view_prior_blend_gain`); a share of the training items seen from
+  the query's own camera (`loss.render_pose_blend_top_share`), and each held-out pair classified again from
+  the localized pose (`eval.reclassify_pairs`);
 - training cameras between the database view and the query's (`loss.render_pose_blend`), the
   factorised visibility loss and head (`loss.patch_loss`, `heads.visibility_hidden`);
 - 16 x 16 patches of 8 px (two Swin stages) instead of 8 x 8 of 16 px, with the cheaper step that
@@ -46,6 +51,16 @@ def get_config():
     point.view_features = True
     point.view_image = True
     point.view_prior = True
+    # the view drawn from the area's dense coloured scan at 2 px cells instead of the submap's own points
+    # (docs/probes.md, session 18); the encoder told how far its camera was moved toward the query (t) and
+    # which points the scan leaves unhidden from there, the visibility logit reading both, and the view prior
+    # 10 ** t times as strong (docs/probes.md, sessions 19-20)
+    point.view_image_source = "scan"
+    point.view_render_cell = 2
+    point.view_blend_input = True
+    point.view_blend_depth = True
+    point.view_prior_blend_gain = 10.0
+    heads.visibility_blend = True
     point.layers = (1, 0, 0, 1, 0, 0, 0, 1)
     point.first_kernel_size = 3
     heads.visibility_hidden = 64
@@ -56,6 +71,9 @@ def get_config():
 
     config.loss.patch_loss = "factorised"
     config.loss.render_pose_blend = 1.0
+    # 30 % of the training items seen from the query's own camera (t = 1), the case of a right estimate's
+    # reclassification (docs/probes.md, session 20: 60 % halved localization)
+    config.loss.render_pose_blend_top_share = 0.3
     config.loss.pixel_start_step = 100_000
     config.loss.kl_start_step = 100_000
 
@@ -89,4 +107,7 @@ def get_config():
     # (docs/probes.md, session 16)
     config.eval.flow_refine_final_rounds = 3
     config.eval.flow_refine_map = "area_final"
+    # each query's best-covering submap classified again from the localized pose (t = 1) beside the first pass
+    # from its database camera: run.json's pair_reclassified_*, a row of the results table
+    config.eval.reclassify_pairs = True
     return config

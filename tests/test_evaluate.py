@@ -172,6 +172,25 @@ def test_pair_accuracies_use_the_best_covering_submap_of_each_query(evaluated, t
     assert f"{run['pair_queries']} queries each with its best-covering submap | {run['pair_patch_accuracy']:.1f} |" in text
 
 
+def test_the_table_shows_the_pairs_classified_again_from_the_localized_pose_when_there_are_some(evaluated):
+    """eval_report.markdown: with eval.reclassify_pairs' counts in run.json, a row of the reclassified pairs'
+    accuracy / its baseline / best in-image patch beside the first pass's; without them, none."""
+    from ep2p_jax import eval_report
+
+    workdir, _, _ = evaluated
+    variants = eval_report.read_variants(str(workdir / "eval"))
+    assert "classified again" not in eval_report.markdown(variants)
+    results, run = variants["main"]
+    run = {**run, "pair_queries": 7, "pair_reclassified_queries": 7, "pair_reclassified_patch_accuracy": 61.25,
+           "pair_reclassified_patch_accuracy_always_not_in_image": 48.5,
+           "pair_reclassified_patch_accuracy_in_image": 33.75}
+    text = eval_report.markdown({**variants, "main": (results, run)})
+    assert (f"7 queries each with its best-covering submap | {run['pair_patch_accuracy']:.1f} | "
+            f"{run['pair_patch_accuracy_always_not_in_image']:.1f} |") in text
+    assert (f", the same pairs classified again from the localized pose | 61.2 | 48.5 | 33.8 | "
+            f"{run['patch_chance_in_image']:.1f} | - |") in text
+
+
 def test_pair_statistics_hand_case():
     """Best and top-2 patches of in-image points, the always-"not in image" count and the AUC."""
     from ep2p_jax import evaluate
