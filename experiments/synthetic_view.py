@@ -22,7 +22,7 @@ also holds (docs/training-notes.md, "Main job"; docs/probes.md, sessions 3-8):
 - localization by the pose search over the patch distributions (`eval.pnp=likelihood`), the only solver
   these distributions localize with, the view prior at half its learned strength (`eval.view_prior_scale`),
   6,000 minimal samples and a floor of 1e-6 on a point's class probability in its score (`eval.search_*`);
-- the search's estimate and its 32 best distinct hypotheses (`eval.flow_refine_starts`, among 128:
+- the search's estimate and its 16 best distinct hypotheses (`eval.flow_refine_starts`, among 128:
   `eval.flow_refine_shortlist`, (1 m, 10 deg) apart: `eval.search_distinct_radius`; the search refines only the
   best of them: `eval.flow_refine_start_rounds=0`) refined by optical flow
   between the query and the retrieved submaps' coloured points rendered from each (`eval.flow_refine_rounds`),
@@ -95,10 +95,11 @@ def get_config():
     # (ep2p_jax/flow_refine.py; docs/probes.md, session 14: over four benchmark seeds, 324 queries, (1 m, 5 deg)
     # 55 -> 107 and (0.25 m, 2 deg) 8 -> 94 end to end, the model trained as before)
     config.eval.flow_refine_rounds = 3
-    # the first search's 32 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
+    # the first search's 16 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
     # the best of them refined by the search itself), the refined pose whose drawing agrees best with the query kept,
-    # and no render-and-compare rounds (docs/probes.md, sessions 15-16, with the numbers of 16 and 32 candidates)
-    config.eval.flow_refine_starts = 32
+    # and no render-and-compare rounds (docs/probes.md, sessions 15-16, with the numbers of 16 and 32 candidates;
+    # 16 since session 20, whose scan-drawn view costs training time: 32 took the fresh clone to 31.5 min)
+    config.eval.flow_refine_starts = 16
     config.eval.flow_refine_start_rounds = 0
     config.eval.flow_refine_shortlist = 128
     config.eval.search_distinct_radius = (1.0, 10.0)
