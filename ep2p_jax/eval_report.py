@@ -68,6 +68,14 @@ def _recalls(recall: dict) -> list[str]:
     return [_num(recall[metrics.threshold_key(*t)]) for t in metrics.THRESHOLDS]
 
 
+def _pair_row(run: dict, prefix: str, label: str) -> str:
+    """A table-4 row of run.json's pair accuracies under `prefix` (evaluate.pair_accuracies): accuracy, the
+    always-"not in image" baseline, the best in-image patch and chance."""
+    values = [run.get(prefix + key) for key in ("patch_accuracy", "patch_accuracy_always_not_in_image",
+                                                "patch_accuracy_in_image")] + [run.get("patch_chance_in_image")]
+    return f"| {label} | " + " | ".join("-" if value is None else f"{value:.1f}" for value in values) + " | - |"
+
+
 def markdown(variants: dict) -> str:
     """Tables laid out like the paper's: localization (1), registration (2), ablations (3),
     patch/pixel accuracy (4), global matching recall@k (figure 5)."""
@@ -117,16 +125,11 @@ def markdown(variants: dict) -> str:
         extra = " | ".join("-" if value is None else f"{value:.1f}" for value in extra)
         lines.append(f"| {_label(variant)} | {results['patch_accuracy']:.1f} | {extra} | {results['pixel_accuracy']:.1f} |")
         if run.get("pair_queries"):  # evaluate.pair_accuracies: training-style pairs, no retrieval
-            pair = [run.get(key) for key in ("pair_patch_accuracy", "pair_patch_accuracy_always_not_in_image",
-                                             "pair_patch_accuracy_in_image", "patch_chance_in_image")]
-            lines.append(f"| {_label(variant)}, {run['pair_queries']} queries each with its best-covering submap | "
-                         + " | ".join("-" if value is None else f"{value:.1f}" for value in pair) + " | - |")
+            lines.append(_pair_row(run, "pair_", f"{_label(variant)}, {run['pair_queries']} queries each with its "
+                                                 "best-covering submap"))
         if run.get("pair_reclassified_queries"):  # eval.reclassify_pairs: the same pairs from the localized pose
-            pair = [run.get(key) for key in ("pair_reclassified_patch_accuracy",
-                                             "pair_reclassified_patch_accuracy_always_not_in_image",
-                                             "pair_reclassified_patch_accuracy_in_image", "patch_chance_in_image")]
-            lines.append(f"| {_label(variant)}, the same pairs classified again from the localized pose | "
-                         + " | ".join("-" if value is None else f"{value:.1f}" for value in pair) + " | - |")
+            lines.append(_pair_row(run, "pair_reclassified_",
+                                   f"{_label(variant)}, the same pairs classified again from the localized pose"))
     name, patch, pixel = PAPER_ACCURACY
     lines += [f"| {name} | {patch} | - | - | - | {pixel} |", ""]
     if any(run.get("pair_queries") for _, run in variants.values()):

@@ -72,7 +72,7 @@ def get_config():
     config.loss.patch_loss = "factorised"
     config.loss.render_pose_blend = 1.0
     # 30 % of the training items seen from the query's own camera (t = 1), the case of a right estimate's
-    # reclassification (docs/probes.md, session 20: 60 % halved localization)
+    # reclassification (docs/probes.md, session 20)
     config.loss.render_pose_blend_top_share = 0.3
     config.loss.pixel_start_step = 100_000
     config.loss.kl_start_step = 100_000
@@ -97,8 +97,7 @@ def get_config():
     config.eval.flow_refine_rounds = 3
     # the first search's 16 best hypotheses among 128, (1 m, 10 deg) apart, refined by flow beside its estimate (only
     # the best of them refined by the search itself), the refined pose whose drawing agrees best with the query kept,
-    # and no render-and-compare rounds (docs/probes.md, sessions 15-16, with the numbers of 16 and 32 candidates;
-    # 16 since session 20, whose scan-drawn view costs training time: 32 took the fresh clone to 31.5 min)
+    # and no render-and-compare rounds (docs/probes.md, sessions 15-16 and 20: 16 rather than 32 for the time budget)
     config.eval.flow_refine_starts = 16
     config.eval.flow_refine_start_rounds = 0
     config.eval.flow_refine_shortlist = 128
