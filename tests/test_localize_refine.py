@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ep2p_jax import database, geometry, localize, pose_search
-from ep2p_jax.models import configs
+from ep2p_jax.models import configs, testing
 from ep2p_jax.models.ep2p import EP2PLoc
 
 K = np.array([[40.0, 0.0, 31.5], [0.0, 40.0, 31.5], [0.0, 0.0, 1.0]], np.float32)
@@ -18,7 +18,7 @@ def test_reclassify_encodes_every_retrieved_submap_from_the_camera_in_its_own_fr
     config.point.view_prior = True
     config.point.colour_features = True
     model = EP2PLoc(config)
-    params = model.init_params(jax.random.key(0))
+    params = testing.random_params(model, *model.dummy_inputs())  # any weights show it; no init compile
     budget = config.point_budget
     rng = np.random.default_rng(0)
     points = rng.uniform(-3, 3, (2, budget, 3)).astype(np.float32)
@@ -239,7 +239,8 @@ def test_temper_view_prior_scales_only_the_learned_prior_strength():
     # a real model with the prior has the parameter where temper_view_prior looks for it
     config = configs.tiny()
     config.point.view_prior = True
-    real = EP2PLoc(config).init_params(jax.random.key(0))
+    real_model = EP2PLoc(config)
+    real = testing.random_params(real_model, *real_model.dummy_inputs())  # its parameter tree, no init compile
     from flax import traverse_util
 
     before = traverse_util.flatten_dict(jax.device_get(real))

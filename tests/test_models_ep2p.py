@@ -144,13 +144,14 @@ def test_view_features_need_the_submap_camera():
     config.point.view_features = True
     model = EP2PLoc(config)
     image, points, valid = model.dummy_inputs()
-    params = model.init_params(jax.random.key(0))
+    params = testing.random_params(model, image, points, valid)  # any weights show it; no init compile
     with pytest.raises(ValueError, match="need the submap's own camera"):
         model.apply(params, points, valid, method=EP2PLoc.encode_points)
     pose = jnp.eye(4).at[2, 3].set(4.0)
     moved = pose.at[0, 3].set(1.0)  # the same points seen from another database camera
     K = jnp.array([[40.0, 0.0, 31.5], [0.0, 40.0, 31.5], [0.0, 0.0, 1.0]])
     cloud = jnp.asarray(np.random.default_rng(0).normal(size=points.shape), jnp.float32)
-    first = model.apply(params, cloud, valid, None, pose, K, method=EP2PLoc.encode_points).point_desc
-    second = model.apply(params, cloud, valid, None, moved, K, method=EP2PLoc.encode_points).point_desc
+    encode = jax.jit(lambda camera: model.apply(params, cloud, valid, None, camera, K,
+                                                method=EP2PLoc.encode_points).point_desc)
+    first, second = encode(pose), encode(moved)
     assert float(jnp.abs(first - second).max()) > 1e-3

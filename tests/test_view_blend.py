@@ -1,6 +1,7 @@
 """The view camera's blend toward the query as model input (model.point.view_blend_input, models/view.py's
 `blend_features`) and the pair encoded again from a pose estimate (ep2p_jax/pair_reclassify.py)."""
 
+import functools
 import os
 
 import cv2
@@ -11,7 +12,7 @@ import pytest
 
 from ep2p_jax import config as config_lib
 from ep2p_jax import geometry, losses
-from ep2p_jax.models import view
+from ep2p_jax.models import testing, view
 from ep2p_jax.models.ep2p import EP2PLoc
 
 IMAGE_HW = (48, 64)
@@ -81,7 +82,7 @@ def test_view_blend_input_validation():
 def blend_model():
     config = _tiny(view_blend_input=True, view_features=True)
     model = EP2PLoc(config.model)
-    return config, model, model.init_params(jax.random.PRNGKey(1))
+    return config, model, testing.random_params(model, *model.dummy_inputs(), seed=1)  # any weights do
 
 
 def test_the_encoder_reads_the_blend_and_none_is_the_database_cameras_zero(blend_model):
@@ -92,10 +93,11 @@ def test_the_encoder_reads_the_blend_and_none_is_the_database_cameras_zero(blend
     K = jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
     pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 4.0]))
 
+    encode_points = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_points))  # one compile per form
+
     def encode(blend):
         extra = {} if blend is None else {"view_blend": jnp.float32(blend)}
-        return np.asarray(model.apply(params, points, valid, None, pose, K, **extra,
-                                      method=EP2PLoc.encode_points).point_desc)
+        return np.asarray(encode_points(params, points, valid, None, pose, K, **extra).point_desc)
 
     default, zero, one = encode(None), encode(0.0), encode(1.0)
     np.testing.assert_array_equal(default, zero)
@@ -116,10 +118,12 @@ def test_view_prior_blend_gain_sharpens_the_prior_by_gain_to_the_t_and_is_valida
     K = np.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
     pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 4.0]))
 
+    encode_points = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_points))  # one compile, three t
+
     def prior_dims(blend):
-        return np.asarray(model.apply(params, jnp.asarray(points), jnp.ones(len(points), bool), None, pose,
-                                      jnp.asarray(K, jnp.float32), view_blend=jnp.float32(blend),
-                                      method=EP2PLoc.encode_points).point_desc)[:, -view.VIEW_PRIOR_DIMS:]
+        return np.asarray(encode_points(params, jnp.asarray(points), jnp.ones(len(points), bool), None, pose,
+                                        jnp.asarray(K, jnp.float32), view_blend=jnp.float32(blend)
+                                        ).point_desc)[:, -view.VIEW_PRIOR_DIMS:]
 
     zero, half, one = prior_dims(0.0), prior_dims(0.5), prior_dims(1.0)
     uv, _ = cv2.projectPoints(points.astype(np.float64), np.zeros(3), np.array([0.0, 0.0, 4.0]), K, None)
@@ -129,7 +133,9 @@ def test_view_prior_blend_gain_sharpens_the_prior_by_gain_to_the_t_and_is_valida
     np.testing.assert_allclose(one, 5.0 * zero, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(half, np.sqrt(5.0) * zero, rtol=1e-5, atol=1e-6)
     plain = _tiny(view_blend_input=True, view_features=True, view_prior=True)
-    assert "view_prior_log_gain" not in EP2PLoc(plain.model).init_params(jax.random.PRNGKey(2))["params"]
+    plain_model = EP2PLoc(plain.model)  # its parameters' shapes: traced, not compiled
+    assert "view_prior_log_gain" not in jax.eval_shape(plain_model.init, jax.random.PRNGKey(2),
+                                                       *plain_model.dummy_inputs())["params"]
     for point in ({"view_prior": True, "view_prior_blend_gain": 5.0},  # no blend input
                   {"view_blend_input": True, "view_features": True, "view_prior_blend_gain": 5.0},  # no prior
                   {"view_blend_input": True, "view_features": True, "view_prior": True,
@@ -209,25 +215,27 @@ def test_visibility_blend_rides_in_the_descriptor_and_moves_only_the_visibility(
     config.model.heads.visibility_blend = True
     config_lib.validate(config)
     model = EP2PLoc(config.model)
-    params = model.init_params(jax.random.PRNGKey(2))
+    params = testing.random_params(model, *model.dummy_inputs(), seed=2)  # the claim is structural: no init compile
     rng = np.random.default_rng(1)
     points = jnp.asarray(rng.uniform(-3, 3, (model.config.point_budget, 3)), jnp.float32)
     valid = jnp.ones(points.shape[:1], bool)
     K = jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
     pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 3.0]))
-    image = model.apply(params, jnp.asarray(rng.uniform(-1, 1, (*model.config.image_hw, 3)), jnp.float32),
-                        method=EP2PLoc.encode_image)
+    image = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_image))(
+        params, jnp.asarray(rng.uniform(-1, 1, (*model.config.image_hw, 3)), jnp.float32))
     width = view.BLEND_FEATURES
     np.testing.assert_array_equal(np.asarray(image.patch_desc[:, -width:]), 0.0)
-    desc = model.apply(params, points, valid, None, pose, K, view_blend=jnp.float32(1.0),
-                       method=EP2PLoc.encode_points).point_desc
+    desc = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_points))(
+        params, points, valid, None, pose, K, view_blend=jnp.float32(1.0)).point_desc
     np.testing.assert_allclose(desc[:, -width:], view.blend_features(points, valid, pose, K,
                                                                      tuple(model.config.image_hw), 1.0))
     assert 0 < float(jnp.sum(desc[:, -1])) < desc.shape[0]  # inside and outside points
 
+    classify_patches = jax.jit(functools.partial(model.apply, method=EP2PLoc.classify_patches))
+
     def classify(blend_dims):
         d = desc.at[:, -width:].set(blend_dims)
-        log_p = model.apply(params, d, image.patch_desc, image.global_desc, method=EP2PLoc.classify_patches)
+        log_p = classify_patches(params, d, image.patch_desc, image.global_desc)
         return np.asarray(log_p[:, 0]), np.asarray(jax.nn.log_softmax(log_p[:, 1:], -1))
 
     out_a, patches_a = classify(0.0)
