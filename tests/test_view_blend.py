@@ -27,6 +27,11 @@ def _tiny(**point):
     return config
 
 
+def _jitted(model, method):
+    """model.apply(params, ..., method=method), compiled once per argument form (op by op it takes ~30 s)."""
+    return jax.jit(functools.partial(model.apply, method=method))
+
+
 def test_blend_features_are_t_and_t_times_inside_opencvs_projection():
     rng = np.random.default_rng(3)
     points = rng.uniform(-4, 4, (500, 3)).astype(np.float32)
@@ -93,7 +98,7 @@ def test_the_encoder_reads_the_blend_and_none_is_the_database_cameras_zero(blend
     K = jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
     pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 4.0]))
 
-    encode_points = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_points))  # one compile per form
+    encode_points = _jitted(model, EP2PLoc.encode_points)
 
     def encode(blend):
         extra = {} if blend is None else {"view_blend": jnp.float32(blend)}
@@ -118,7 +123,7 @@ def test_view_prior_blend_gain_sharpens_the_prior_by_gain_to_the_t_and_is_valida
     K = np.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
     pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 4.0]))
 
-    encode_points = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_points))  # one compile, three t
+    encode_points = _jitted(model, EP2PLoc.encode_points)
 
     def prior_dims(blend):
         return np.asarray(encode_points(params, jnp.asarray(points), jnp.ones(len(points), bool), None, pose,
@@ -221,17 +226,17 @@ def test_visibility_blend_rides_in_the_descriptor_and_moves_only_the_visibility(
     valid = jnp.ones(points.shape[:1], bool)
     K = jnp.array([[30.0, 0, 31.5], [0, 30.0, 31.5], [0, 0, 1]])
     pose = geometry.make_pose(jnp.eye(3), jnp.array([0.0, 0.0, 3.0]))
-    image = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_image))(
+    image = _jitted(model, EP2PLoc.encode_image)(
         params, jnp.asarray(rng.uniform(-1, 1, (*model.config.image_hw, 3)), jnp.float32))
     width = view.BLEND_FEATURES
     np.testing.assert_array_equal(np.asarray(image.patch_desc[:, -width:]), 0.0)
-    desc = jax.jit(functools.partial(model.apply, method=EP2PLoc.encode_points))(
+    desc = _jitted(model, EP2PLoc.encode_points)(
         params, points, valid, None, pose, K, view_blend=jnp.float32(1.0)).point_desc
     np.testing.assert_allclose(desc[:, -width:], view.blend_features(points, valid, pose, K,
                                                                      tuple(model.config.image_hw), 1.0))
     assert 0 < float(jnp.sum(desc[:, -1])) < desc.shape[0]  # inside and outside points
 
-    classify_patches = jax.jit(functools.partial(model.apply, method=EP2PLoc.classify_patches))
+    classify_patches = _jitted(model, EP2PLoc.classify_patches)
 
     def classify(blend_dims):
         d = desc.at[:, -width:].set(blend_dims)
